@@ -1,0 +1,19 @@
+"""The node types sphgraph ships; registered through the entry point group ``sphgraph.nodes``."""
+from nodes.boundary import BoxTank
+from nodes.density import DensitySummation
+from nodes.emitters import FluidBox, Merge, Sphere
+from nodes.eos import LinearEos, TaitEos
+from nodes.forces import ArtificialViscosity, Gravity, LaplacianViscosity, PressureForce
+from nodes.integrators import SymplecticEuler
+from nodes.neighbours import NeighbourSearch
+from nodes.outputs import ParticleOutput
+from nodes.params import Resolution
+from nodes.probes import DamFront
+from nodes.solvers import WcsphSolver
+from nodes.timestep import CflTimeStep
+
+NODE_TYPES = [
+    Resolution, FluidBox, Sphere, Merge, BoxTank, NeighbourSearch, DensitySummation,
+    TaitEos, LinearEos, PressureForce, LaplacianViscosity, ArtificialViscosity, Gravity,
+    CflTimeStep, WcsphSolver, SymplecticEuler, ParticleOutput, DamFront,
+]

@@ -1,0 +1,136 @@
+"""Emitters: a fluid box and a sphere on a (jittered) cubic lattice, and a merge.
+
+One ``spacing`` sets the resolution; the kernel support is ``kernel_factor * spacing``. The
+particle mass makes the summation density of a particle inside a perfect lattice equal the rest
+density exactly:  m = rho0 / sum_k W(x_k)  over the lattice points x_k around a prototype
+particle (Solenthaler & Pajarola 2009 use the same prototype idea for PCISPH's delta).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+
+import torch
+from pydantic import Field, model_validator
+
+from graph import Node, NodeParams, Port
+from nodes.errors import NodeError
+from nodes.kernels import poly6
+from nodes.types import FLOAT, PARTICLES, Particles
+
+Vec3 = tuple[float, float, float]
+
+
+def lattice_mass(spacing: float, support: float, rest_density: float) -> float:
+    k = math.ceil(support / spacing)
+    r = torch.arange(-k, k + 1, dtype=torch.float64) * spacing
+    g = torch.stack(torch.meshgrid(r, r, r, indexing="ij"), -1).reshape(-1, 3)
+    return rest_density / float(poly6((g * g).sum(-1), support).sum())
+
+
+def lattice_in_box(lo: Vec3, hi: Vec3, spacing: float) -> torch.Tensor:
+    """Cell-centred lattice filling [lo, hi]: points lo + (k + 1/2) spacing (float64)."""
+    axes = []
+    for a, b in zip(lo, hi):
+        n = int(math.floor((b - a) / spacing + 1e-6))
+        axes.append(a + (torch.arange(n, dtype=torch.float64) + 0.5) * spacing)
+    if any(len(ax) == 0 for ax in axes):
+        return torch.zeros((0, 3), dtype=torch.float64)
+    return torch.stack(torch.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
+
+
+class EmitterParams(NodeParams):
+    spacing: float = Field(0.01, gt=0, le=10, description="particle spacing [m] (resolution); "
+                           "a connected 'spacing' input overrides it")
+    jitter: float = Field(0.0, ge=0, le=0.5, description="random offset per coordinate, as a "
+                          "fraction of the spacing (0 = perfect lattice)")
+    velocity: Vec3 = Field((0.0, 0.0, 0.0), description="initial velocity [m/s]")
+    rest_density: float = Field(1000.0, gt=0, description="rest density rho0 [kg/m^3]")
+    kernel_factor: float = Field(2.0, ge=1.2, le=4.0, description="kernel support radius h "
+                                 "in spacings")
+
+
+class _Emitter(Node):
+    inputs = {"spacing": Port(FLOAT, "overrides the spacing parameter", optional=True)}
+    outputs = {"particles": Port(PARTICLES)}
+
+    def points(self, spacing: float) -> torch.Tensor:
+        raise NotImplementedError
+
+    def run(self, ctx, spacing=None):
+        q = self.params
+        s = float(spacing) if spacing is not None else q.spacing
+        if not (s > 0):
+            raise NodeError(self.id, f"spacing must be > 0 (got {s})", "spacing")
+        x = self.points(s)
+        if q.jitter > 0 and len(x):
+            gen = ctx.generator(self.id)
+            x = x + (torch.rand(x.shape, generator=gen, dtype=torch.float64) * 2 - 1) * q.jitter * s
+        n = x.shape[0]
+        if n > 50_000_000:
+            raise NodeError(self.id, f"{n} particles: spacing {s} is too small", "spacing")
+        support = q.kernel_factor * s
+        dev, f32 = ctx.device, torch.float32
+        return {"particles": Particles(
+            x=x.to(device=dev, dtype=f32),
+            v=torch.tensor(q.velocity, dtype=f32, device=dev).expand(n, 3).clone(),
+            ids=torch.arange(n, dtype=torch.int64, device=dev),
+            mass=lattice_mass(s, support, q.rest_density), spacing=s, support=support,
+            rest_density=q.rest_density)}
+
+
+class FluidBoxParams(EmitterParams):
+    lo: Vec3 = Field((0.0, 0.0, 0.0), description="lower corner [m]")
+    hi: Vec3 = Field((0.1, 0.1, 0.1), description="upper corner [m]")
+
+    @model_validator(mode="after")
+    def _ordered(self):
+        if any(b <= a for a, b in zip(self.lo, self.hi)):
+            raise ValueError("hi must exceed lo on every axis")
+        return self
+
+
+class FluidBox(_Emitter):
+    type_name = "emit.fluid_box"
+    description = "A box of fluid on a (jittered) lattice"
+    Params = FluidBoxParams
+
+    def points(self, s):
+        return lattice_in_box(self.params.lo, self.params.hi, s)
+
+
+class SphereParams(EmitterParams):
+    center: Vec3 = Field((0.0, 0.2, 0.0), description="centre [m]")
+    radius: float = Field(0.05, gt=0, description="radius [m]")
+
+
+class Sphere(_Emitter):
+    type_name = "emit.sphere"
+    description = "A sphere of fluid (a drop) on a (jittered) lattice"
+    Params = SphereParams
+
+    def points(self, s):
+        c, r = self.params.center, self.params.radius
+        x = lattice_in_box(tuple(a - r for a in c), tuple(a + r for a in c), s)
+        ct = torch.tensor(c, dtype=torch.float64)
+        return x[((x - ct) ** 2).sum(-1) <= r * r]
+
+
+class Merge(Node):
+    type_name = "particles.merge"
+    description = "Joins particle sets of the same resolution into one"
+    inputs = {"particles": Port(PARTICLES, multiple=True)}
+    outputs = {"particles": Port(PARTICLES)}
+
+    def run(self, ctx, particles):
+        first = particles[0]
+        for other in particles[1:]:
+            for attr in ("spacing", "support", "rest_density", "mass"):
+                a, b = getattr(first, attr), getattr(other, attr)
+                if not math.isclose(a, b, rel_tol=1e-9):
+                    raise NodeError(self.id, f"inputs differ in {attr} ({a} vs {b}); "
+                                    "give every emitter the same spacing and material")
+        x = torch.cat([p.x for p in particles])
+        v = torch.cat([p.v for p in particles])
+        ids = torch.arange(x.shape[0], dtype=torch.int64, device=x.device)
+        return {"particles": replace(first, x=x, v=v, ids=ids)}

@@ -1,0 +1,66 @@
+"""Symplectic Euler with a box tank that nothing leaves.
+
+    v(t + dt) = v(t) + dt a(t)
+    x(t + dt) = x(t) + dt v(t + dt)
+
+then every particle outside the tank's inner faces is put back on the face and loses the velocity
+component into the wall (no penetration at any speed: the clamp does not depend on dt). A NaN, an
+Inf or a speed above ``max_speed`` stops the run here, before any output sees it.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+
+import torch
+from pydantic import Field
+
+from graph import Node, NodeParams, Port
+from nodes.errors import NumericalError
+from nodes.types import BOUNDARY, PARTICLES, TIME_STEP, VECTOR_FIELD, Boundary, Particles, \
+    TimeStep
+
+
+def clamp_to_box(x: torch.Tensor, v: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor):
+    below, above = x < lo, x > hi
+    x = torch.where(below, lo, torch.where(above, hi, x))
+    v = torch.where(below, v.clamp_min(0.0), torch.where(above, v.clamp_max(0.0), v))
+    return x, v
+
+
+class IntegratorParams(NodeParams):
+    max_speed: float = Field(50.0, gt=0, description="a faster particle is a blow-up [m/s]")
+    wall_margin: float = Field(0.01, ge=0, lt=0.5, description="particles are kept this "
+                               "fraction of the spacing inside the walls")
+
+
+class SymplecticEuler(Node):
+    type_name = "integrate.symplectic_euler"
+    description = "Symplectic Euler step with tank containment and blow-up detection"
+    inputs = {"particles": Port(PARTICLES), "accel": Port(VECTOR_FIELD),
+              "dt": Port(TIME_STEP), "boundary": Port(BOUNDARY, optional=True)}
+    outputs = {"particles": Port(PARTICLES, "the state at t + dt")}
+    Params = IntegratorParams
+
+    def run(self, ctx, particles: Particles, accel, dt: TimeStep, boundary: Boundary | None = None):
+        p = particles
+        v = p.v + dt.dt * accel
+        x = p.x + dt.dt * v
+        if boundary is not None:
+            m = self.params.wall_margin * p.spacing
+            lo = torch.tensor(boundary.lo, dtype=x.dtype, device=x.device) + m
+            hi = torch.tensor(boundary.hi, dtype=x.dtype, device=x.device) - m
+            x, v = clamp_to_box(x, v, lo, hi)
+        if p.n:
+            vmax2, xmax = torch.stack([(v * v).sum(-1).max(), x.abs().max()]).tolist()
+            if not (math.isfinite(vmax2) and math.isfinite(xmax)):
+                raise NumericalError(self.id, p.step + 1, p.time + dt.dt,
+                                     "NaN or Inf in positions or velocities")
+            if vmax2 > self.params.max_speed ** 2:
+                raise NumericalError(self.id, p.step + 1, p.time + dt.dt,
+                                     f"speed {math.sqrt(vmax2):.3g} m/s exceeds max_speed "
+                                     f"{self.params.max_speed:g} m/s (runaway velocity)")
+        out = p.advanced(x, v, dt.dt)
+        if dt.target is not None:
+            out = replace(out, time=dt.target)  # land exactly, without rounding drift
+        return {"particles": out}

@@ -1,0 +1,69 @@
+"""Pressure solvers. Every solver node has the same ports, so a graph swaps the method by
+changing the node's ``type`` alone:
+
+    inputs:  particles, neighbours, boundary (optional), density, accel (non-pressure, several)
+    outputs: accel (total acceleration for the integrator), pressure, dt (the step it needs)
+
+The solver chooses the time step because its stability decides it (WCSPH: the acoustic CFL
+condition; incompressible solvers take far larger steps).
+"""
+from __future__ import annotations
+
+from typing import Literal
+
+import torch
+from pydantic import Field
+
+from graph import Node, Port
+from nodes.eos import pressure_from_density
+from nodes.forces import pressure_acceleration
+from nodes.timestep import TimeStepParams, choose_dt
+from nodes.types import BOUNDARY, NEIGHBOURS, PARTICLES, SCALAR_FIELD, TIME_STEP, VECTOR_FIELD
+
+SOLVER_INPUTS = {
+    "particles": Port(PARTICLES),
+    "neighbours": Port(NEIGHBOURS),
+    "boundary": Port(BOUNDARY, optional=True),
+    "density": Port(SCALAR_FIELD, "summation density at the current positions"),
+    "accel": Port(VECTOR_FIELD, "non-pressure accelerations (gravity, viscosity, ...)",
+                  multiple=True),
+}
+SOLVER_OUTPUTS = {
+    "accel": Port(VECTOR_FIELD, "total acceleration [m/s^2]"),
+    "pressure": Port(SCALAR_FIELD, "[Pa]"),
+    "dt": Port(TIME_STEP),
+}
+
+
+def total(accels: list[torch.Tensor] | None, like: torch.Tensor) -> torch.Tensor:
+    out = torch.zeros_like(like)
+    for a in accels or []:
+        out = out + a
+    return out
+
+
+class WcsphParams(TimeStepParams):
+    eos: Literal["tait", "linear"] = Field("tait", description="equation of state")
+    sound_speed: float = Field(20.0, gt=0, description="numerical speed of sound c [m/s]; "
+                               "about 10x the largest flow speed keeps density errors near 1%")
+    gamma: float = Field(7.0, ge=1, le=10, description="Tait exponent")
+
+
+class WcsphSolver(Node):
+    """Weakly compressible SPH (Becker & Teschner 2007): pressure from the equation of state,
+    pressure force by the symmetric spiky-gradient form."""
+
+    type_name = "solver.wcsph"
+    description = "Weakly compressible SPH: Tait/linear EOS, acoustic CFL time step"
+    inputs = SOLVER_INPUTS
+    outputs = SOLVER_OUTPUTS
+    Params = WcsphParams
+
+    def run(self, ctx, particles, neighbours, density, accel, boundary=None):
+        q = self.params
+        p = pressure_from_density(density, particles.rest_density, q.sound_speed, q.eos, q.gamma,
+                                  allow_tension=False)
+        a = total(accel, particles.x) + pressure_acceleration(particles, neighbours, boundary,
+                                                              density, p)
+        dt = choose_dt(self.id, particles, a, q, ctx.next_stop, q.sound_speed)
+        return {"accel": a, "pressure": p, "dt": dt}

@@ -1,0 +1,92 @@
+"""The values that flow along edges, and their port type names.
+
+Modelled on warp.sim: static set-up (a tank's boundary samples) is separate from the
+time-varying fluid state, which is replaced, never mutated, from one step to the next.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+import torch
+
+# Port type names (graph/ compares them as plain strings)
+PARTICLES = "Particles"
+BOUNDARY = "Boundary"
+NEIGHBOURS = "Neighbours"
+SCALAR_FIELD = "ScalarField"   # one float per fluid particle, shape (N,)
+VECTOR_FIELD = "VectorField"   # one 3-vector per fluid particle, shape (N, 3)
+FLOAT = "Float"
+TIME_STEP = "TimeStep"
+
+
+@dataclass(frozen=True)
+class Particles:
+    """Fluid particles at one instant.
+
+    ``support`` is the kernel support radius h (kernels vanish beyond it); ``spacing`` the
+    initial inter-particle distance that sets the resolution; ``mass`` the mass of every particle.
+    ``ids`` is a persistent id per particle, so outputs stay consistent if particles are reordered.
+    """
+
+    x: torch.Tensor          # (N, 3) float32 positions [m]
+    v: torch.Tensor          # (N, 3) float32 velocities [m/s]
+    ids: torch.Tensor        # (N,) int64 persistent ids
+    mass: float              # [kg]
+    spacing: float           # [m]
+    support: float           # kernel support radius h [m]
+    rest_density: float      # [kg/m^3]
+    time: float = 0.0        # simulated time [s]
+    step: int = 0
+
+    @property
+    def n(self) -> int:
+        return int(self.x.shape[0])
+
+    @property
+    def device(self) -> torch.device:
+        return self.x.device
+
+    def advanced(self, x: torch.Tensor, v: torch.Tensor, dt: float) -> "Particles":
+        return replace(self, x=x, v=v, time=self.time + dt, step=self.step + 1)
+
+
+@dataclass(frozen=True)
+class Boundary:
+    """Static boundary: an axis-aligned box tank sampled by one layer of boundary particles.
+
+    ``psi`` is each boundary particle's density contribution rho0 * V_b (Akinci et al. 2012,
+    eq. 4 and 5); ``lo``/``hi`` the inner faces of the walls, used to keep fluid inside.
+    """
+
+    x: torch.Tensor          # (M, 3) float32
+    psi: torch.Tensor        # (M,) float32 [kg]
+    lo: tuple[float, float, float]
+    hi: tuple[float, float, float]
+
+
+@dataclass(frozen=True)
+class Neighbours:
+    """Exact fixed-radius neighbour pairs, sorted by the receiving particle ``i``.
+
+    Fluid-fluid pairs exclude i == j and hold both (i, j) and (j, i). Fluid-boundary pairs map
+    fluid ``i`` to boundary ``j``. ``radius`` is the search radius (the kernel support).
+    """
+
+    i: torch.Tensor          # (P,) int64
+    j: torch.Tensor          # (P,) int64
+    bi: torch.Tensor         # (Q,) int64 fluid index
+    bj: torch.Tensor         # (Q,) int64 boundary index
+    radius: float
+
+    @property
+    def pairs(self) -> int:
+        return int(self.i.numel())
+
+
+@dataclass(frozen=True)
+class TimeStep:
+    """The step size chosen for this step and what limited it."""
+
+    dt: float
+    limit: str               # "cfl", "force", "viscous", "sound", "max_dt", "fixed_dt", "event"
+    target: float | None = None  # set when the step lands exactly on a requested time

@@ -1,0 +1,1 @@
+"""sphgraph runtime: runs graphs, writes and reads run outputs."""

@@ -1,0 +1,359 @@
+"""Run outputs: ``McapOutput`` writes ``DIR/run.mcap`` plus CSV tables; ``NullOutput`` discards.
+
+Both implement ``nodes.io.RunOutput``.  MCAP layout written by ``McapOutput``:
+
+* header profile ``""`` (no well-known profile applies), library ``sphgraph/<ver>; mcap-python/<ver>``;
+* chunked, zstd-compressed, chunks of about 1 MiB, with message indexes, chunk indexes,
+  statistics, repeated schemas/channels and summary offsets (the mcap writer's defaults);
+* one channel per topic, message encoding ``json``; schema encoding ``jsonschema``, schema data
+  the compact JSON of the schema dict; one schema record per schema name;
+* ``log_time == publish_time == round(time * 1e9)`` ns of simulated time, ``sequence`` counting
+  up per channel from 0;
+* a metadata record ``"sphgraph"`` with the string dict given at construction (more can be
+  added with :meth:`McapOutput.add_metadata`).
+
+Messages are streamed: only the writer's current chunk is held in memory.
+"""
+from __future__ import annotations
+
+import csv
+import json
+import math
+from pathlib import Path, PurePosixPath, PureWindowsPath
+from typing import Any, Mapping, Sequence
+
+import mcap
+from mcap.well_known import MessageEncoding, SchemaEncoding
+from mcap.writer import CompressionType, IndexType, Writer
+
+__all__ = ["McapOutput", "NullOutput", "MCAP_FILENAME", "METADATA_NAME", "time_to_ns"]
+
+MCAP_FILENAME = "run.mcap"
+METADATA_NAME = "sphgraph"
+CHUNK_SIZE = 1024 * 1024
+
+
+def _library_identifier() -> str:
+    try:
+        from importlib.metadata import version
+
+        ours = version("sphgraph")
+    except Exception:  # not installed as a distribution (running from a checkout)
+        ours = "0+unknown"
+    theirs = getattr(mcap, "__version__", "unknown")
+    return f"sphgraph/{ours}; mcap-python/{theirs}"
+
+
+def time_to_ns(time: float) -> int:
+    """Simulated time [s] -> integer nanoseconds, as stored in MCAP log/publish times."""
+    try:
+        t = float(time)
+    except (TypeError, ValueError):
+        raise TypeError(f"time must be a number of seconds, got {time!r}") from None
+    if not math.isfinite(t) or t < 0:
+        raise ValueError(f"time must be finite and >= 0 seconds, got {time!r}")
+    return int(round(t * 1e9))
+
+
+# --------------------------------------------------------------------------------------------
+# JSON encoding of messages
+
+
+def _json_default(obj: Any) -> Any:
+    """Make numpy / torch values JSON-serialisable (scalars -> Python numbers, arrays -> lists)."""
+    if hasattr(obj, "detach"):  # torch.Tensor
+        obj = obj.detach().cpu().numpy()
+    if hasattr(obj, "tolist"):  # numpy scalar or array
+        return obj.tolist()
+    raise TypeError(f"object of type {type(obj).__name__} is not JSON serialisable")
+
+
+def _sanitize(obj: Any) -> Any:
+    """Replace non-finite floats (not valid JSON) with None, recursively."""
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, Mapping):
+        return {k: _sanitize(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_sanitize(v) for v in obj]
+    if hasattr(obj, "detach") or hasattr(obj, "tolist"):
+        return _sanitize(_json_default(obj))
+    return obj
+
+
+def encode_json(message: Mapping[str, Any]) -> bytes:
+    """Compact UTF-8 JSON; NaN/Inf become ``null`` so the file stays valid JSON."""
+    try:
+        text = json.dumps(message, separators=(",", ":"), allow_nan=False, default=_json_default)
+    except ValueError:
+        text = json.dumps(
+            _sanitize(message), separators=(",", ":"), allow_nan=False, default=_json_default
+        )
+    return text.encode("utf-8")
+
+
+def _schema_bytes(schema: Mapping[str, Any]) -> bytes:
+    return json.dumps(schema, separators=(",", ":"), allow_nan=False).encode("utf-8")
+
+
+# --------------------------------------------------------------------------------------------
+# MCAP output
+
+
+class McapChannel:
+    """One MCAP channel; ``write(time, message)`` logs a JSON message at simulated ``time``."""
+
+    def __init__(self, output: "McapOutput", channel_id: int, topic: str, schema_name: str):
+        self._output = output
+        self.channel_id = channel_id
+        self.topic = topic
+        self.schema_name = schema_name
+        self._sequence = 0
+
+    def write(self, time: float, message: dict[str, Any]) -> None:
+        ns = time_to_ns(time)
+        data = encode_json(message)
+        self._output._add_message(self, ns, data, self._sequence)
+        self._sequence += 1
+
+
+class CsvTable:
+    """A CSV file with a header row; every ``append`` is written and flushed at once."""
+
+    def __init__(self, path: Path, columns: Sequence[str]):
+        self.path = path
+        self.columns = [str(c) for c in columns]
+        self._file = open(path, "w", newline="", encoding="utf-8")
+        self._writer = csv.writer(self._file)
+        self._writer.writerow(self.columns)
+        self._file.flush()
+
+    @staticmethod
+    def _cell(value: Any) -> Any:
+        if hasattr(value, "detach"):
+            value = value.detach().cpu()
+            value = value.item() if value.numel() == 1 else value.tolist()
+        elif hasattr(value, "item") and getattr(value, "size", 2) == 1:
+            value = value.item()  # numpy scalar / 1-element array -> Python number
+        if isinstance(value, float):
+            return repr(value)  # shortest string that round-trips exactly
+        return value
+
+    def append(self, row: Sequence[float]) -> None:
+        if self._file.closed:
+            raise RuntimeError(f"table {self.path.name!r} is closed")
+        cells = [self._cell(v) for v in row]
+        if len(cells) != len(self.columns):
+            raise ValueError(
+                f"table {self.path.name!r}: row has {len(cells)} values, expected "
+                f"{len(self.columns)} ({', '.join(self.columns)})"
+            )
+        self._writer.writerow(cells)
+        self._file.flush()
+
+    def close(self) -> None:
+        if not self._file.closed:
+            self._file.close()
+
+
+class McapOutput:
+    """Writes a run to ``directory/run.mcap`` (channels) and ``directory/<name>`` (tables).
+
+    ``metadata`` (str -> str) is stored as the MCAP metadata record ``"sphgraph"``.  Call
+    :meth:`close` (idempotent) or use as a context manager to finish the file with its summary.
+    """
+
+    def __init__(self, directory: Path | str, metadata: Mapping[str, str] | None = None):
+        self.directory = Path(directory)
+        self.directory.mkdir(parents=True, exist_ok=True)
+        self.path = self.directory / MCAP_FILENAME
+        meta = self._check_metadata(METADATA_NAME, metadata or {})
+        self._file = open(self.path, "wb")
+        self._writer = Writer(
+            self._file,
+            chunk_size=CHUNK_SIZE,
+            compression=CompressionType.ZSTD,
+            index_types=IndexType.ALL,
+            repeat_channels=True,
+            repeat_schemas=True,
+            use_chunking=True,
+            use_statistics=True,
+            use_summary_offsets=True,
+            enable_crcs=True,
+        )
+        self._closed = False
+        self._schemas: dict[str, tuple[int, bytes]] = {}   # name -> (id, data)
+        self._channels: dict[str, McapChannel] = {}        # topic -> channel
+        self._tables: dict[str, CsvTable] = {}             # resolved path -> table
+        try:
+            self._writer.start(profile="", library=_library_identifier())
+            self._writer.add_metadata(METADATA_NAME, meta)
+            self._file.flush()
+        except BaseException:
+            self._file.close()
+            raise
+
+    # -- RunOutput --------------------------------------------------------------------------
+
+    def channel(self, topic: str, schema_name: str, schema: dict[str, Any]) -> McapChannel:
+        self._check_open()
+        if not isinstance(topic, str) or not topic:
+            raise ValueError(f"channel topic must be a non-empty string, got {topic!r}")
+        if not isinstance(schema_name, str) or not schema_name:
+            raise ValueError(f"schema name must be a non-empty string, got {schema_name!r}")
+        data = _schema_bytes(schema)
+        existing = self._channels.get(topic)
+        if existing is not None:
+            if existing.schema_name != schema_name or self._schemas[schema_name][1] != data:
+                raise ValueError(
+                    f"channel {topic!r} already registered with schema {existing.schema_name!r}"
+                )
+            return existing
+        if schema_name in self._schemas:
+            schema_id, known = self._schemas[schema_name]
+            if known != data:
+                raise ValueError(
+                    f"schema {schema_name!r} registered twice with different definitions"
+                )
+        else:
+            schema_id = self._writer.register_schema(
+                name=schema_name, encoding=SchemaEncoding.JSONSchema, data=data
+            )
+            self._schemas[schema_name] = (schema_id, data)
+        channel_id = self._writer.register_channel(
+            topic=topic, message_encoding=MessageEncoding.JSON, schema_id=schema_id
+        )
+        ch = McapChannel(self, channel_id, topic, schema_name)
+        self._channels[topic] = ch
+        return ch
+
+    def table(self, name: str, columns: Sequence[str]) -> CsvTable:
+        self._check_open()
+        path = self._table_path(name)
+        key = str(path)
+        if key in self._tables:
+            raise ValueError(f"table {name!r} already opened in this run")
+        if not columns:
+            raise ValueError(f"table {name!r} needs at least one column")
+        path.parent.mkdir(parents=True, exist_ok=True)
+        table = CsvTable(path, columns)
+        self._tables[key] = table
+        return table
+
+    # -- extras -----------------------------------------------------------------------------
+
+    def add_metadata(self, name: str, data: Mapping[str, str]) -> None:
+        """Write another metadata record (e.g. the run's final status)."""
+        self._check_open()
+        self._writer.add_metadata(name, self._check_metadata(name, data))
+        self._file.flush()
+
+    def flush(self) -> None:
+        """Write out the chunk in progress and flush the file (costs compression ratio)."""
+        self._check_open()
+        flush = getattr(self._writer, "flush", None)  # mcap >= 1.3
+        if flush is not None:
+            flush()
+        self._file.flush()
+
+    @property
+    def closed(self) -> bool:
+        return self._closed
+
+    def close(self) -> None:
+        """Finish the MCAP file (last chunk, indexes, summary, footer) and close the tables."""
+        if self._closed:
+            return
+        self._closed = True
+        try:
+            self._writer.finish()
+        finally:
+            self._file.close()
+            for table in self._tables.values():
+                table.close()
+
+    def __enter__(self) -> "McapOutput":
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        self.close()
+
+    # -- internals --------------------------------------------------------------------------
+
+    def _add_message(self, channel: McapChannel, ns: int, data: bytes, sequence: int) -> None:
+        self._check_open()
+        self._writer.add_message(
+            channel_id=channel.channel_id,
+            log_time=ns,
+            data=data,
+            publish_time=ns,
+            sequence=sequence,
+        )
+
+    def _check_open(self) -> None:
+        if self._closed:
+            raise RuntimeError(f"run output {self.path} is already closed")
+
+    @staticmethod
+    def _check_metadata(name: str, data: Mapping[str, str]) -> dict[str, str]:
+        out: dict[str, str] = {}
+        for k, v in data.items():
+            if not isinstance(k, str) or not isinstance(v, str):
+                raise TypeError(
+                    f"metadata {name!r}: keys and values must be strings, got "
+                    f"{type(k).__name__} -> {type(v).__name__} for key {k!r}"
+                )
+            out[k] = v
+        return out
+
+    def _table_path(self, name: str) -> Path:
+        if not isinstance(name, str) or not name:
+            raise ValueError(f"table name must be a non-empty string, got {name!r}")
+        for pure in (PurePosixPath(name), PureWindowsPath(name)):
+            if pure.is_absolute() or pure.anchor or ".." in pure.parts:
+                raise ValueError(f"table name {name!r} must be a relative path inside the run directory")
+        path = self.directory / name
+        if path.resolve() == self.path.resolve():
+            raise ValueError(f"table name {name!r} clashes with the MCAP file")
+        return path
+
+
+# --------------------------------------------------------------------------------------------
+# Null output
+
+
+class _NullChannel:
+    def write(self, time: float, message: dict[str, Any]) -> None:
+        pass
+
+
+class _NullTable:
+    def append(self, row: Sequence[float]) -> None:
+        pass
+
+
+class NullOutput:
+    """A RunOutput that discards everything (used when no ``--out`` is given)."""
+
+    closed = False
+
+    def channel(self, topic: str, schema_name: str, schema: dict[str, Any]) -> _NullChannel:
+        return _NullChannel()
+
+    def table(self, name: str, columns: Sequence[str]) -> _NullTable:
+        return _NullTable()
+
+    def add_metadata(self, name: str, data: Mapping[str, str]) -> None:
+        pass
+
+    def flush(self) -> None:
+        pass
+
+    def close(self) -> None:
+        pass
+
+    def __enter__(self) -> "NullOutput":
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        pass

@@ -1,0 +1,116 @@
+"""The scheduler loop: once-nodes, then the step nodes until the clock reaches the end time,
+then one observe pass so that sinks see the final state.
+
+warp.sim-style: nodes are pure functions of their inputs; all that crosses a step is the graph's
+declared state, which the loop replaces after every step.
+"""
+from __future__ import annotations
+
+import math
+import time
+from collections import defaultdict
+from dataclasses import dataclass, field
+from typing import Any, Callable
+
+from graph.model import STATE_NODE
+from graph.plan import Plan
+from graph.validate import Ref
+from nodes.errors import NodeError
+from runtime.context import Context
+from runtime.devices import synchronize
+
+
+@dataclass
+class RunResult:
+    steps: int
+    time: float
+    wall_s: float
+    state: dict[str, Any]
+    node_seconds: dict[str, float] = field(default_factory=dict)
+    node_calls: dict[str, int] = field(default_factory=dict)
+
+
+class Scheduler:
+    def __init__(self, plan: Plan, ctx: Context, profile: bool = False,
+                 on_step: Callable[[float, int, float], None] | None = None):
+        self.plan, self.ctx, self.profile, self.on_step = plan, ctx, profile, on_step
+        self.graph = plan.graph
+        self.kept = [n for n in plan.once + plan.step]
+        self.node_seconds: dict[str, float] = defaultdict(float)
+        self.node_calls: dict[str, int] = defaultdict(int)
+        self._nodes = [self.graph.nodes[n] for n in self.kept]
+
+    # -- values ------------------------------------------------------------------------------
+    def _lookup(self, ref: Ref, values: dict, state: dict) -> Any:
+        if ref.node == STATE_NODE:
+            return state[ref.port]
+        try:
+            return values[ref.node][ref.port]
+        except KeyError:
+            raise NodeError(ref.node, f"did not produce its output '{ref.port}'") from None
+
+    def _call(self, nid: str, values: dict, state: dict) -> None:
+        node = self.graph.nodes[nid]
+        kwargs = {}
+        for port, refs in self.graph.inputs[nid].items():
+            kwargs[port] = ([self._lookup(r, values, state) for r in refs]
+                            if isinstance(refs, list) else self._lookup(refs, values, state))
+        if self.profile:
+            synchronize(self.ctx.device)
+            t0 = time.perf_counter()
+        out = node.run(self.ctx, **kwargs) or {}
+        if self.profile:
+            synchronize(self.ctx.device)
+            self.node_seconds[nid] += time.perf_counter() - t0
+        self.node_calls[nid] += 1
+        values[nid] = out
+
+    def _clock(self, state: dict) -> float:
+        name = self.graph.clock
+        return float(getattr(state[name], "time", 0.0)) if name else 0.0
+
+    # -- the loop ----------------------------------------------------------------------------
+    def run(self) -> RunResult:
+        ctx, g = self.ctx, self.graph
+        t_start = time.perf_counter()
+        for nid in self.kept:
+            g.nodes[nid].setup(ctx)
+        values: dict[str, dict[str, Any]] = {}
+        for nid in self.plan.once:
+            self._call(nid, values, {})
+        state = {name: self._lookup(init, values, {}) for name, (init, _) in g.state.items()}
+        t, steps = self._clock(state), 0
+        tol = 1e-12 * max(1.0, ctx.end_time)
+        if self.plan.step and not g.state:
+            raise NodeError(self.plan.step[0], "runs every step but the graph declares no state")
+        while self.plan.step and t < ctx.end_time - tol:
+            ctx.step = steps
+            ctx.next_stop = min([ctx.end_time] + [n.next_event(t) for n in self._nodes])
+            step_values = dict(values)
+            for nid in self.plan.step:
+                self._call(nid, step_values, state)
+            state = {name: self._lookup(nxt, step_values, state)
+                     for name, (_, nxt) in g.state.items()}
+            t_new = self._clock(state)
+            if not t_new > t:
+                raise NodeError(g.clock or "?", f"the clock did not advance at step {steps} "
+                                f"(t = {t:.6g} s)")
+            steps += 1
+            if self.on_step:
+                self.on_step(t_new, steps, t_new - t)
+            t = t_new
+        ctx.next_stop = math.inf
+        observe_values = dict(values)
+        for nid in self.plan.observe:
+            self._call(nid, observe_values, state)
+        return RunResult(steps=steps, time=t, wall_s=time.perf_counter() - t_start, state=state,
+                         node_seconds=dict(self.node_seconds), node_calls=dict(self.node_calls))
+
+    def finish(self) -> None:
+        """Always called (also after an error): nodes flush what they hold."""
+        for nid in self.kept:
+            try:
+                self.graph.nodes[nid].finish(self.ctx)
+            except Exception:  # a failing finish must not hide the original error
+                pass
+

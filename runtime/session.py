@@ -1,0 +1,111 @@
+"""Running a graph file from Python: the whole of ``sphgraph run`` without the command line.
+
+    from runtime.session import run_graph
+    result = run_graph("graphs/dam_break.json", sets=["res.level=low"], out="runs/db", until=0.5)
+"""
+from __future__ import annotations
+
+import json
+import platform
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Sequence
+
+import torch
+
+from graph import GraphFile, Registry
+from graph.loader import apply_overrides, load_graph
+from graph.plan import Plan, make_plan
+from graph.validate import validate
+from runtime.context import Context
+from runtime.devices import pick_device
+from runtime.mcap_output import McapOutput, NullOutput
+from runtime.progress import Progress
+from runtime.scheduler import RunResult, Scheduler
+
+ENTRY_POINT_GROUP = "sphgraph.nodes"
+
+
+def default_registry() -> Registry:
+    reg = Registry().load_entry_points(ENTRY_POINT_GROUP)
+    from nodes.builtin import NODE_TYPES  # running from a source tree without installing
+    for t in NODE_TYPES:
+        if t.type_name not in reg:
+            reg.register(t)
+    return reg
+
+
+@dataclass
+class Prepared:
+    graph: GraphFile
+    plan: Plan
+    source: str
+
+
+def prepare(graph: str | Path | GraphFile, sets: Sequence[str] = (),
+            registry: Registry | None = None) -> Prepared:
+    """Load, apply overrides, validate and plan (raises GraphError listing every problem)."""
+    source = str(graph) if not isinstance(graph, GraphFile) else "<graph>"
+    spec = graph if isinstance(graph, GraphFile) else load_graph(graph)
+    if sets:
+        spec = apply_overrides(spec, sets)
+    valid = validate(spec, registry or default_registry(), source)
+    return Prepared(spec, make_plan(valid), source)
+
+
+def versions() -> dict[str, str]:
+    from importlib.metadata import PackageNotFoundError, version
+    out = {"python": platform.python_version(), "torch": torch.__version__}
+    for pkg in ("sphgraph", "mcap", "numpy"):
+        try:
+            out[pkg] = version(pkg)
+        except PackageNotFoundError:
+            out[pkg] = "not installed"
+    return out
+
+
+def run_graph(graph: str | Path | GraphFile, sets: Sequence[str] = (), out: str | Path | None = None,
+              device: str = "auto", until: float | None = None, profile: bool = False,
+              progress: bool | None = None, prepared: Prepared | None = None) -> RunResult:
+    prep = prepared or prepare(graph, sets)
+    spec = prep.graph
+    dev = pick_device(device)
+    end_time = until if until is not None else spec.run.end_time
+    torch.manual_seed(spec.run.seed)
+    meta: dict[str, Any] = {
+        "graph": spec.to_json(), "graph_file": prep.source, "device": str(dev),
+        "seed": str(spec.run.seed), "end_time": repr(end_time),
+        "command_line": " ".join(sys.argv), **{f"version.{k}": v for k, v in versions().items()},
+    }
+    output = McapOutput(Path(out), meta) if out is not None else NullOutput()
+    ctx = Context(device=dev, seed=spec.run.seed, output=output, end_time=end_time)
+    bar = Progress(end_time, spec.name, enabled=progress)
+    sched = Scheduler(prep.plan, ctx, profile=profile, on_step=bar.update)
+    try:
+        result = sched.run()
+    finally:
+        bar.close()
+        sched.finish()
+        output.close()
+    return result
+
+
+def profile_table(prep: Prepared, result: RunResult) -> str:
+    total = sum(result.node_seconds.values()) or 1e-12
+    lines = [f"{'node':<20} {'type':<28} {'calls':>7} {'total s':>9} {'ms/call':>9} {'share':>6}"]
+    for nid in prep.plan.once + prep.plan.step:
+        s = result.node_seconds.get(nid, 0.0)
+        c = result.node_calls.get(nid, 0)
+        lines.append(f"{nid:<20} {type(prep.plan.graph.nodes[nid]).type_name:<28} {c:>7} "
+                     f"{s:>9.3f} {1e3 * s / max(c, 1):>9.3f} {100 * s / total:>5.1f}%")
+    for nid in prep.plan.pruned:
+        lines.append(f"{nid:<20} {type(prep.plan.graph.nodes[nid]).type_name:<28} "
+                     f"{'pruned':>7} {0.0:>9.3f} {'-':>9} {0.0:>5.1f}%")
+    lines.append(f"{result.steps} steps, {result.wall_s:.2f} s wall, "
+                 f"{1e3 * result.wall_s / max(result.steps, 1):.2f} ms/step")
+    return "\n".join(lines)
+
+
+def dump_json(obj: Any) -> str:
+    return json.dumps(obj, indent=2)

@@ -1,0 +1,19 @@
+#!/usr/bin/env bash
+# The main job on a fresh machine: set up, then run the dam break and the splash at low
+# resolution, writing runs/dam_break/run.mcap (+ front.csv) and runs/splash/run.mcap.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+bash scripts/setup.sh
+.venv/bin/sphgraph run graphs/dam_break.json --out runs/dam_break
+.venv/bin/sphgraph run graphs/splash.json --out runs/splash --until 0.5
+.venv/bin/python - <<'PY'
+import csv
+from runtime.reference import martin_moyce_z
+rows = list(csv.DictReader(open("runs/dam_break/front.csv")))
+print("dam-break surge front Z = x_front/a at T = t sqrt(g/a):")
+for target in (1.0, 2.0, 3.0):
+    r = min(rows, key=lambda r: abs(float(r["T"]) - target))
+    ref = martin_moyce_z(float(r["T"]))
+    ref_text = f"{ref:.2f}" if ref is not None else "beyond the data"
+    print(f"  T = {float(r['T']):.2f}  Z = {float(r['Z']):.2f}   Martin & Moyce 1952: {ref_text}")
+PY

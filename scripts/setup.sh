@@ -1,0 +1,19 @@
+#!/usr/bin/env bash
+# Creates .venv and installs sphgraph into it. Usage: scripts/setup.sh [--cluster]
+#   --cluster  also builds torch-cluster from source (5-12 minutes on 2 cores) for its backend.
+# torch 2.13.0 (CPU) goes in first, so nothing below can pull a multi-GB CUDA build.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+PY=${PYTHON:-python3}
+[ -x .venv/bin/python ] || "$PY" -m venv .venv
+PIP=".venv/bin/python -m pip"
+$PIP install -q --upgrade pip setuptools wheel
+.venv/bin/python -c "import torch" 2>/dev/null || $PIP install -q torch==2.13.0
+$PIP install -q -e ".[test]"
+if [ "${1:-}" = "--cluster" ]; then
+  if ! .venv/bin/python -c "import torch_cluster" 2>/dev/null; then
+    echo "building torch-cluster from source (5-12 minutes on 2 cores)..."
+    # no build isolation: build against the torch installed above, not a fresh download
+    $PIP install -q --no-build-isolation "torch-cluster>=1.6"
+  fi
+fi

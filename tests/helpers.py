@@ -1,0 +1,27 @@
+"""Small builders shared by the physics tests (real nodes, no scheduler)."""
+import torch
+
+
+from nodes.boundary import BoxTank
+from nodes.emitters import FluidBox
+from nodes.neighbours import NeighbourSearch
+from runtime.context import Context
+from runtime.mcap_output import NullOutput
+
+
+def ctx(seed=0):
+    return Context(device=torch.device("cpu"), seed=seed, output=NullOutput(), end_time=1.0)
+
+
+def fluid_box(lo, hi, spacing, **kw):
+    node = FluidBox("box", FluidBox.Params(lo=lo, hi=hi, spacing=spacing, **kw))
+    return node.run(ctx())["particles"]
+
+
+def tank(particles, lo, hi):
+    return BoxTank("tank", BoxTank.Params(lo=lo, hi=hi)).run(ctx(), particles)["boundary"]
+
+
+def neighbours(particles, boundary=None, backend="cell_list"):
+    node = NeighbourSearch("nb", NeighbourSearch.Params(backend=backend))
+    return node.run(ctx(), particles, boundary)["neighbours"]

@@ -1,0 +1,67 @@
+"""Kernels against their analytic integrals (Mueller et al. 2003), by radial quadrature."""
+import math
+
+import pytest
+import torch
+
+from nodes.kernels import poly6, poly6_zero, spiky_grad, viscosity_laplacian
+
+
+def radial_integral(f, h, n=200_001):
+    r = torch.linspace(0.0, h, n, dtype=torch.float64)
+    return float(torch.trapezoid(4 * math.pi * r * r * f(r), r))
+
+
+@pytest.mark.parametrize("h", [0.01, 0.5, 2.0])
+def test_poly6_integrates_to_one(h):
+    assert radial_integral(lambda r: poly6(r * r, h), h) == pytest.approx(1.0, rel=1e-6)
+
+
+@pytest.mark.parametrize("h", [0.01, 1.0])
+def test_spiky_is_normalised(h):
+    # W_spiky = 15/(pi h^6) (h - r)^3 integrates to 1; its gradient magnitude is 45/(pi h^6)(h-r)^2
+    r = torch.linspace(1e-9, h, 100_001, dtype=torch.float64)
+    dx = torch.stack([r, torch.zeros_like(r), torch.zeros_like(r)], -1)
+    g = spiky_grad(dx, r, h)[:, 0]
+    # W(r) = int_r^h -dW/dr' dr'  => W(0) = int_0^h |g| dr = 15 / (pi h^3)
+    assert float(torch.trapezoid(-g, r)) == pytest.approx(15 / (math.pi * h ** 3), rel=1e-6)
+    w = 15 / (math.pi * h ** 6) * (h - r) ** 3
+    assert float(torch.trapezoid(4 * math.pi * r * r * w, r)) == pytest.approx(1.0, rel=1e-6)
+
+
+def test_viscosity_laplacian_flux():
+    # lap W_visc = 45/(pi h^6)(h - r) integrates over the ball to 15 / h^2
+    h = 0.3
+    got = radial_integral(lambda r: viscosity_laplacian(r, h), h)
+    assert got == pytest.approx(4 * math.pi * 45 / (math.pi * h ** 6) * (h ** 4 / 12), rel=1e-6)
+    assert float(viscosity_laplacian(torch.tensor([h, 2 * h]), h).abs().max()) == 0.0
+
+
+def test_kernels_vanish_outside_support_and_poly6_zero():
+    h = 0.1
+    r2 = torch.tensor([h * h, (1.5 * h) ** 2], dtype=torch.float64)
+    assert torch.all(poly6(r2, h) == 0)
+    assert float(poly6(torch.zeros(1, dtype=torch.float64), h)) == pytest.approx(poly6_zero(h))
+
+
+def test_gradient_is_antisymmetric_and_points_inward():
+    torch.manual_seed(0)
+    h = 0.2
+    dx = (torch.rand(500, 3, dtype=torch.float64) - 0.5) * 0.3
+    r = dx.norm(dim=-1)
+    g1, g2 = spiky_grad(dx, r, h), spiky_grad(-dx, r, h)
+    assert torch.allclose(g1, -g2)
+    inside = r < h
+    # W decreases with r: the gradient at x_i - x_j points from i towards j
+    assert torch.all((g1[inside] * dx[inside]).sum(-1) < 0)
+    assert torch.all(g1[~inside] == 0)
+
+
+def test_gradient_matches_finite_difference_of_spiky():
+    h = 0.1
+    w = lambda r: 15 / (math.pi * h ** 6) * (h - r).clamp_min(0) ** 3
+    r0 = torch.tensor([0.03], dtype=torch.float64)
+    eps = 1e-7
+    fd = (w(r0 + eps) - w(r0 - eps)) / (2 * eps)
+    dx = torch.tensor([[0.03, 0.0, 0.0]], dtype=torch.float64)
+    assert float(spiky_grad(dx, r0, h)[0, 0]) == pytest.approx(float(fd), rel=1e-6)

@@ -1,0 +1,98 @@
+"""Whole graphs run through the scheduler: hydrostatic pressure, containment, determinism,
+blow-up handling."""
+import math
+
+import pytest
+import torch
+
+from nodes.density import summation_density
+from nodes.eos import tait_pressure
+from nodes.errors import NumericalError
+from runtime.mcap_read import read_messages, summary
+from runtime.session import prepare, run_graph
+from tests.helpers import neighbours
+
+G = 9.81
+
+
+def final(result):
+    return result.state["fluid"]
+
+
+def test_hydrostatic_tank_settles_to_rho_g_depth(graphs_dir):
+    prep = prepare(graphs_dir / "hydrostatic.json")
+    res = run_graph(None, prepared=prep, until=1.5, progress=False)
+    p = final(res)
+    boundary = prep.plan.graph.nodes["tank"].run(_ctx(), p)["boundary"]
+    rho = summation_density(p, neighbours(p, boundary), boundary)
+    solver = prep.plan.graph.nodes["solver"].params
+    pressure = tait_pressure(rho, p.rest_density, solver.sound_speed, solver.gamma)
+    surface = float(p.x[:, 1].max()) + 0.5 * p.spacing
+    # the column keeps its volume (weakly compressible: within ~2 %) and comes to rest
+    assert surface == pytest.approx(0.1, rel=0.03)
+    assert float(p.v.norm(dim=-1).max()) < 0.05
+    # away from the free surface (two supports), p = rho0 g (H - y) within a few percent
+    deep = p.x[:, 1] < surface - 2 * p.support
+    expected = p.rest_density * G * (surface - p.x[deep, 1])
+    rel = (pressure[deep] - expected).abs() / expected
+    assert float(rel.mean()) < 0.05, f"mean relative error {float(rel.mean()):.3f}"
+    # binned by depth, the profile is linear
+    ys = p.x[deep, 1]
+    for lo in (0.0, 0.02, 0.04):
+        sel = (ys >= lo) & (ys < lo + 0.02)
+        if sel.any():
+            got = float(pressure[deep][sel].mean())
+            want = float(expected[sel].mean())
+            assert got == pytest.approx(want, rel=0.05)
+
+
+def _ctx():
+    from tests.helpers import ctx
+    return ctx()
+
+
+def test_dam_break_keeps_every_particle_in_the_tank_and_the_front_advances(graphs_dir, tmp_path):
+    res = run_graph(graphs_dir / "dam_break.json", out=tmp_path, until=0.25, progress=False)
+    p = final(res)
+    lo, hi = torch.tensor([0.0, 0.0, 0.0]), torch.tensor([0.6, 0.4, 0.05])
+    assert bool(((p.x >= lo) & (p.x <= hi)).all())
+    assert torch.isfinite(p.x).all() and torch.isfinite(p.v).all()
+    fronts = [(t, m["Z"]) for _, t, m in read_messages(tmp_path / "run.mcap", "/metrics/front")]
+    assert fronts[0][1] == pytest.approx(1.0 + 0.5 / 16, abs=1e-3)  # the column edge at t = 0
+    zs = [z for _, z in fronts]
+    assert zs[-1] > 2.0   # by T = 2.5 the surge has more than doubled the column's width
+    assert all(b >= a - 0.05 for a, b in zip(zs, zs[1:]))   # it does not run backwards
+
+
+def test_same_graph_and_seed_give_bitwise_equal_runs(graphs_dir):
+    sets = ["pool.jitter=0.05", "drop.jitter=0.05"]
+    a = final(run_graph(graphs_dir / "splash.json", sets=sets, until=0.02, progress=False))
+    b = final(run_graph(graphs_dir / "splash.json", sets=sets, until=0.02, progress=False))
+    c = final(run_graph(graphs_dir / "splash.json", sets=sets + ["run.seed=1"], until=0.02,
+                        progress=False))
+    assert torch.equal(a.x, b.x) and torch.equal(a.v, b.v)
+    assert not torch.equal(a.x, c.x)
+
+
+def test_blow_up_stops_at_the_first_bad_step_and_keeps_good_frames(graphs_dir, tmp_path):
+    # a fixed step 100x too large: the run must stop with a clear error, not write NaNs
+    sets = ["solver.fixed_dt=0.01", "particles.fps=1000"]
+    with pytest.raises(NumericalError) as e:
+        run_graph(graphs_dir / "dam_break.json", sets=sets, out=tmp_path, until=1.0,
+                  progress=False)
+    assert "step" in str(e.value) and "integrate" in str(e.value)
+    s = summary(tmp_path / "run.mcap")   # the file was closed properly
+    assert s["topics"]["/particles"]["count"] >= 1
+    for _, _, msg in read_messages(tmp_path / "run.mcap", "/particles"):
+        from nodes.schemas import decode_pointcloud
+        pts = decode_pointcloud(msg)
+        assert all(bool(torch.isfinite(torch.from_numpy(pts[k])).all()) for k in pts)
+
+
+def test_frames_land_exactly_on_their_times(graphs_dir, tmp_path):
+    run_graph(graphs_dir / "splash.json", out=tmp_path, until=0.1, progress=False)
+    times = [t for _, t, _ in read_messages(tmp_path / "run.mcap", "/particles")]
+    assert len(times) == 4   # 0, 1/30, 2/30, 3/30
+    for k, t in enumerate(times):
+        assert t == pytest.approx(k / 30, abs=1e-9)
+    assert math.isclose(times[-1], 0.1, abs_tol=1e-9)
