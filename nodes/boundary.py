@@ -5,7 +5,7 @@ The walls continue the fluid's lattice outward (Adami, Hu & Adams 2012, "dummy p
 at a wall has the full neighbourhood of an interior one. Each sample's density contribution is
 psi_b = rho0 V_b, V_b being its lattice cell volume (the fluid's m / rho0 when the tank size is a
 multiple of the spacing), so a lattice at rest has rho = rho0 up to the walls. In the momentum
-equation the samples take the fluid particle's pressure (pressure mirroring, see nodes/forces.py).
+equation they push with the fluid particle's own pressure (Akinci et al. 2012, see nodes/forces.py).
 Fluid is also kept inside the walls by the integrator, whatever its speed.
 """
 from __future__ import annotations
@@ -17,6 +17,7 @@ from pydantic import Field, model_validator
 
 from graph import Node, NodeParams, Port
 from nodes.errors import NodeError
+from nodes.search import build_index
 from nodes.types import BOUNDARY, PARTICLES, Boundary, Particles
 
 Vec3 = tuple[float, float, float]
@@ -86,7 +87,9 @@ class BoxTank(Node):
                 k = int(out.nonzero()[0])
                 raise NodeError(self.id, f"{int(out.sum())} fluid particles start outside the "
                                 f"tank (first at {x[k].tolist()})", "lo")
-        return {"boundary": Boundary(x=xb, psi=psi, lo=tuple(q.lo), hi=tuple(q.hi))}
+        # the walls never move: bin them once, query them every step
+        return {"boundary": Boundary(x=xb, psi=psi, lo=tuple(q.lo), hi=tuple(q.hi),
+                                     index=build_index(xb, particles.support))}
 
     @staticmethod
     def _lattice_scale(p: Particles) -> float:

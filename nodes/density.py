@@ -9,7 +9,7 @@ import torch
 
 from graph import Node, NodeParams, Port
 from nodes.kernels import poly6, poly6_zero
-from nodes.pairs import sum_to
+from nodes.pairs import boundary_pairs, fluid_pairs, gather, sum_to
 from nodes.types import BOUNDARY, NEIGHBOURS, PARTICLES, SCALAR_FIELD, Boundary, Neighbours, \
     Particles
 
@@ -17,13 +17,12 @@ from nodes.types import BOUNDARY, NEIGHBOURS, PARTICLES, SCALAR_FIELD, Boundary,
 def summation_density(p: Particles, nb: Neighbours, boundary: Boundary | None,
                       x: torch.Tensor | None = None) -> torch.Tensor:
     """rho (N,) at positions ``x`` (default: the particles' own; PCISPH passes predicted ones)."""
-    x = p.x if x is None else x
     h = p.support
-    r2 = ((x[nb.i] - x[nb.j]) ** 2).sum(-1)
-    rho = sum_to(nb.i, p.mass * poly6(r2, h), p.n) + p.mass * poly6_zero(h)
+    _, r = fluid_pairs(p, nb, x)
+    rho = sum_to(nb.i, p.mass * poly6(r * r, h), p.n) + p.mass * poly6_zero(h)
     if boundary is not None and nb.bi.numel():
-        rb2 = ((x[nb.bi] - boundary.x[nb.bj]) ** 2).sum(-1)
-        rho = rho + sum_to(nb.bi, boundary.psi[nb.bj] * poly6(rb2, h), p.n)
+        _, rb = boundary_pairs(p, boundary, nb, x)
+        rho = rho + sum_to(nb.bi, gather(boundary.psi, nb.bj) * poly6(rb * rb, h), p.n)
     return rho
 
 

@@ -26,12 +26,17 @@ def poly6_zero(h: float) -> float:
     return 315.0 / (64.0 * math.pi * h ** 3)
 
 
-def spiky_grad(dx: torch.Tensor, r: torch.Tensor, h: float) -> torch.Tensor:
-    """grad W_spiky at offsets dx = x_i - x_j (P, 3) with distances r (P,). Zero at r = 0."""
+def spiky_grad_scale(r: torch.Tensor, h: float) -> torch.Tensor:
+    """s(r) with grad W_spiky(dx) = s(|dx|) dx: one float per pair, so that sums over pairs
+    scale the offsets once (zero at r = 0 and r >= h)."""
     c = -45.0 / (math.pi * h ** 6)
     q = (h - r).clamp_min(0.0)
-    scale = c * q * q / r.clamp_min(1e-12 * h)
-    return dx * scale.unsqueeze(-1)
+    return c * q * q / r.clamp_min(1e-12 * h)
+
+
+def spiky_grad(dx: torch.Tensor, r: torch.Tensor, h: float) -> torch.Tensor:
+    """grad W_spiky at offsets dx = x_i - x_j (P, 3) with distances r (P,). Zero at r = 0."""
+    return dx * spiky_grad_scale(r, h).unsqueeze(-1)
 
 
 def viscosity_laplacian(r: torch.Tensor, h: float) -> torch.Tensor:

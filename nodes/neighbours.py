@@ -13,7 +13,8 @@ from pydantic import Field
 
 from graph import Node, NodeParams, Port
 from nodes.errors import NodeError
-from nodes.search import NeighbourOverflowError, radius_pairs
+from nodes.pairs import gather
+from nodes.search import NeighbourOverflowError, query_index, radius_pairs
 from nodes.types import BOUNDARY, NEIGHBOURS, PARTICLES, Boundary, Neighbours, Particles
 
 
@@ -36,7 +37,10 @@ class NeighbourSearch(Node):
         try:
             i, j = radius_pairs(particles.x, None, h, backend=q.backend,
                                 max_neighbors=q.max_neighbors)
-            if boundary is not None:
+            if boundary is not None and q.backend == "cell_list" and boundary.index is not None \
+                    and boundary.index.radius == h:
+                bi, bj = query_index(boundary.index, particles.x)
+            elif boundary is not None:
                 bi, bj = radius_pairs(particles.x, boundary.x, h, backend=q.backend,
                                       max_neighbors=q.max_neighbors)
             else:
@@ -45,4 +49,15 @@ class NeighbourSearch(Node):
             raise NodeError(self.id, str(e), "max_neighbors") from None
         except ImportError as e:
             raise NodeError(self.id, str(e), "backend") from None
-        return {"neighbours": Neighbours(i=i, j=j, bi=bi, bj=bj, radius=h)}
+        return {"neighbours": with_geometry(particles.x, boundary, i, j, bi, bj, h)}
+
+
+def with_geometry(x: torch.Tensor, boundary: Boundary | None, i, j, bi, bj,
+                  radius: float) -> Neighbours:
+    dx = gather(x, i) - gather(x, j)
+    if boundary is not None:
+        bdx = gather(x, bi) - gather(boundary.x, bj)
+    else:
+        bdx = torch.zeros((0, 3), dtype=x.dtype, device=x.device)
+    return Neighbours(i=i, j=j, bi=bi, bj=bj, radius=radius, dx=dx, r=dx.norm(dim=-1),
+                      bdx=bdx, br=bdx.norm(dim=-1))

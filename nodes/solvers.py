@@ -63,7 +63,8 @@ class WcsphSolver(Node):
         q = self.params
         p = pressure_from_density(density, particles.rest_density, q.sound_speed, q.eos, q.gamma,
                                   allow_tension=False)
-        a = total(accel, particles.x) + pressure_acceleration(particles, neighbours, boundary,
-                                                              density, p)
+        a_np = total(accel, particles.x)
+        a = a_np + pressure_acceleration(particles, neighbours, boundary, density, p,
+                                         accel=a_np)
         dt = choose_dt(self.id, particles, a, q, ctx.next_stop, q.sound_speed)
         return {"accel": a, "pressure": p, "dt": dt}

@@ -6,6 +6,7 @@ time-varying fluid state, which is replaced, never mutated, from one step to the
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
+from typing import Any
 
 import torch
 
@@ -62,6 +63,7 @@ class Boundary:
     psi: torch.Tensor        # (M,) float32 [kg]
     lo: tuple[float, float, float]
     hi: tuple[float, float, float]
+    index: Any = None        # nodes.search.CellIndex of x for the kernel support, built once
 
 
 @dataclass(frozen=True)
@@ -70,6 +72,8 @@ class Neighbours:
 
     Fluid-fluid pairs exclude i == j and hold both (i, j) and (j, i). Fluid-boundary pairs map
     fluid ``i`` to boundary ``j``. ``radius`` is the search radius (the kernel support).
+    The pair geometry at the positions searched is computed once per step, here, and shared by
+    every sum over neighbours: ``dx = x_i - x_j``, ``r = |dx|`` (and ``bdx``, ``br`` to walls).
     """
 
     i: torch.Tensor          # (P,) int64
@@ -77,6 +81,10 @@ class Neighbours:
     bi: torch.Tensor         # (Q,) int64 fluid index
     bj: torch.Tensor         # (Q,) int64 boundary index
     radius: float
+    dx: torch.Tensor         # (P, 3) float32
+    r: torch.Tensor          # (P,) float32
+    bdx: torch.Tensor        # (Q, 3) float32
+    br: torch.Tensor         # (Q,) float32
 
     @property
     def pairs(self) -> int:

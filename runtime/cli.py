@@ -1,4 +1,4 @@
-"""The ``sphgraph`` command line: run, validate, plan, schema, nodes.
+"""The ``sphgraph`` command line: run, validate, plan, schema, nodes, replay.
 
 Exit codes: 0 success; 2 bad input (graph file, parameter, device, MCAP file); 3 numerical
 blow-up (the outputs keep every good step); 130 interrupted.
@@ -21,8 +21,23 @@ def _err(line: str) -> None:
 
 def cmd_run(args) -> int:
     from runtime.session import prepare, profile_table, run_graph
-    prep = prepare(args.graph, args.set or [])
-    result = run_graph(args.graph, out=args.out, device=args.device, until=args.until,
+    if args.from_mcap is not None:
+        if args.graph is not None:
+            _err("give either a graph file or --from FILE.mcap, not both")
+            return EXIT_BAD_INPUT
+        from runtime.mcap_read import McapReadError
+        from runtime.session import prepare_from_mcap
+        try:
+            prep = prepare_from_mcap(args.from_mcap, args.set or [])
+        except McapReadError as e:
+            _err(str(e))
+            return EXIT_BAD_INPUT
+    elif args.graph is None:
+        _err("give a graph file, or --from FILE.mcap to re-run the graph stored in a log")
+        return EXIT_BAD_INPUT
+    else:
+        prep = prepare(args.graph, args.set or [])
+    result = run_graph(prep.graph, out=args.out, device=args.device, until=args.until,
                        profile=args.profile, progress=None if not args.quiet else False,
                        prepared=prep)
     where = f", wrote {args.out}/run.mcap" if args.out else ""
@@ -32,6 +47,83 @@ def cmd_run(args) -> int:
     if args.profile:
         print(profile_table(prep, result))
     return 0
+
+
+def cmd_replay(args) -> int:
+    """Summary of a log; export, frames, video and plots on request (see runtime.replay)."""
+    from runtime.mcap_read import McapReadError
+    from runtime.replay import ReplayError, export_topic, open_log
+    try:
+        log = open_log(args.file)
+        s = log.summary
+        if not s["complete"] and s["message_count"] == 0:
+            _err(s["damage"])
+            return EXIT_BAD_INPUT
+        if not s["complete"]:
+            print(f"warning: {s['damage']}", file=sys.stderr)
+        else:  # the summary can be intact over a corrupt chunk: check every chunk once
+            report = log.verify()
+            if report.damaged:
+                print(f"warning: {report.describe()}", file=sys.stderr)
+        if args.json:
+            print(json.dumps({**s, "metadata": log.metadata}, indent=2))
+        else:
+            print(_format_summary(log))
+        if args.export is not None:
+            if args.topic is None:
+                raise ReplayError("--export needs --topic T (the topic to export)")
+            info = export_topic(log, args.topic, args.export)
+            print(f"exported {info['messages']} messages of {args.topic} to {args.export}")
+        if args.render is not None or args.video is not None or args.plots is not None:
+            from runtime import render
+            topic = args.topic or "/particles"
+            if args.render is not None:
+                paths = render.render_frames(log, args.render, topic=topic, view=args.view,
+                                             every=args.every)
+                print(f"rendered {len(paths)} frames of {topic} to {args.render}/")
+            if args.video is not None:
+                n = render.write_video(log, args.video, topic=topic, view=args.view,
+                                       every=args.every, fps=args.fps)
+                print(f"wrote {args.video} ({n} frames)")
+            if args.plots is not None:
+                paths = render.plot_metrics(log, args.plots)
+                print(f"plotted {len(paths)} topic(s) to {args.plots}/: "
+                      + (", ".join(p.name for p in paths) or "no metric topic in this log"))
+    except (McapReadError, ReplayError) as e:
+        _err(str(e))
+        return EXIT_BAD_INPUT
+    return 0
+
+
+def _format_summary(log) -> str:
+    s, meta = log.summary, log.run_metadata
+    state = "complete" if s["complete"] else "DAMAGED (read up to its last complete chunk)"
+    lines = [f"{s['path']}: {log.path.stat().st_size} bytes, {state}",
+             f"  library: {s['library']}"]
+    if s["message_count"]:
+        lines.append(f"  time: {s['start_time']:.6g} .. {s['end_time']:.6g} s simulated, "
+                     f"{s['message_count']} messages in {s['chunk_count']} chunks")
+    else:
+        lines.append("  no messages")
+    lines.append("  topics:")
+    width = max([len(t) for t in s["topics"]] + [5])
+    for topic, info in s["topics"].items():
+        lines.append(f"    {topic:<{width}}  {info['count']:>7} messages  {info['schema']} "
+                     f"({info['schema_encoding']}, {info['message_encoding']})")
+    graph = log.graph
+    if graph is not None:
+        lines.append(f"  graph: {graph.get('name', '?')} ({len(graph.get('nodes', []))} nodes; "
+                     f"`sphgraph run --from {log.path}` re-runs it)")
+    for key in ("graph_file", "device", "seed", "end_time", "command_line"):
+        if key in meta:
+            lines.append(f"  {key}: {meta[key]}")
+    versions = [f"{k[len('version.'):]} {v}" for k, v in meta.items() if k.startswith("version.")]
+    if versions:
+        lines.append(f"  versions: {', '.join(versions)}")
+    others = [name for name in log.metadata if name != "sphgraph"]
+    if others:
+        lines.append(f"  other metadata records: {', '.join(others)}")
+    return "\n".join(lines)
 
 
 def cmd_validate(args) -> int:
@@ -94,7 +186,13 @@ def build_parser() -> argparse.ArgumentParser:
                        help="override a node parameter (repeatable); run.end_time, run.seed too")
         return p
 
-    p = graph_cmd("run", "run a graph")
+    p = sub.add_parser("run", help="run a graph")
+    p.add_argument("graph", nargs="?", help="graph file (JSON); or --from FILE.mcap")
+    p.add_argument("--set", action="append", metavar="NODE.PARAM=VALUE",
+                   help="override a node parameter (repeatable); run.end_time, run.seed too")
+    p.add_argument("--from", dest="from_mcap", metavar="FILE.mcap",
+                   help="re-run the graph (and seed, end time) stored in a run log; --set, "
+                        "--until, --out, --device apply on top")
     p.add_argument("--out", metavar="DIR", help="write DIR/run.mcap (and CSV tables)")
     p.add_argument("--device", default="auto", help="auto (CUDA when present), cpu or cuda")
     p.add_argument("--until", type=float, metavar="SECONDS", help="simulated end time")
@@ -105,6 +203,19 @@ def build_parser() -> argparse.ArgumentParser:
         func=cmd_validate)
     graph_cmd("plan", "execution order and pruned nodes").set_defaults(func=cmd_plan)
     sub.add_parser("schema", help="JSON Schema of graph files").set_defaults(func=cmd_schema)
+    p = sub.add_parser("replay", help="summary of a run log; export, render, video, plots")
+    p.add_argument("file", help="an MCAP run log (DIR/run.mcap)")
+    p.add_argument("--topic", metavar="T", help="topic to export or render (render: /particles)")
+    p.add_argument("--export", metavar="OUT", help="write --topic to OUT.npz or OUT.csv")
+    p.add_argument("--render", metavar="DIR", help="frames of the point cloud to DIR/*.png")
+    p.add_argument("--video", metavar="OUT.mp4", help="the frames as a video (ffmpeg)")
+    p.add_argument("--plots", metavar="DIR", help="plots of every metric topic to DIR/*.png")
+    p.add_argument("--view", default="iso", choices=["iso", "front", "side", "top"],
+                   help="fixed camera of --render/--video (default iso)")
+    p.add_argument("--every", type=int, default=1, metavar="N", help="render every N-th frame")
+    p.add_argument("--fps", type=float, help="video frame rate (default: real time, at most 60)")
+    p.add_argument("--json", action="store_true", help="the summary as JSON")
+    p.set_defaults(func=cmd_replay)
     p = sub.add_parser("nodes", help="node types with their ports and parameters")
     p.add_argument("type", nargs="?", help="show one type only")
     p.add_argument("--json", action="store_true")

@@ -3,8 +3,8 @@
 Both implement ``nodes.io.RunOutput``.  MCAP layout written by ``McapOutput``:
 
 * header profile ``""`` (no well-known profile applies), library ``sphgraph/<ver>; mcap-python/<ver>``;
-* chunked, zstd-compressed, chunks of about 1 MiB, with message indexes, chunk indexes,
-  statistics, repeated schemas/channels and summary offsets (the mcap writer's defaults);
+* chunked, zstd-compressed, chunks of about ``chunk_size`` (1 MiB) uncompressed, with message
+  indexes, chunk indexes, statistics, repeated schemas/channels and summary offsets;
 * one channel per topic, message encoding ``json``; schema encoding ``jsonschema``, schema data
   the compact JSON of the schema dict; one schema record per schema name;
 * ``log_time == publish_time == round(time * 1e9)`` ns of simulated time, ``sequence`` counting
@@ -13,12 +13,29 @@ Both implement ``nodes.io.RunOutput``.  MCAP layout written by ``McapOutput``:
   added with :meth:`McapOutput.add_metadata`).
 
 Messages are streamed: only the writer's current chunk is held in memory.
+
+Crash safety:
+
+* every chunk is handed to the operating system (``flush``) as soon as it is written, and the
+  chunk in progress is closed and written after at most ``flush_interval`` seconds of wall time
+  (checked when a message arrives), so a process killed at any moment (SIGKILL included) leaves
+  a file whose every complete chunk is readable (``runtime.mcap_read.recover_messages``); what
+  is lost is at most the messages of the last ``flush_interval`` seconds;
+* the metadata record is written (and flushed) before any message, so even a file killed before
+  its first chunk names its graph;
+* a Ctrl-C (SIGINT) that arrives while a record is being written is held until the record is
+  complete, so :meth:`McapOutput.close` (run in ``finally``) always finishes a consistent file.
 """
 from __future__ import annotations
 
+import contextlib
 import csv
 import json
 import math
+import os
+import signal
+import threading
+import time as _time
 from pathlib import Path, PurePosixPath, PureWindowsPath
 from typing import Any, Mapping, Sequence
 
@@ -30,7 +47,8 @@ __all__ = ["McapOutput", "NullOutput", "MCAP_FILENAME", "METADATA_NAME", "time_t
 
 MCAP_FILENAME = "run.mcap"
 METADATA_NAME = "sphgraph"
-CHUNK_SIZE = 1024 * 1024
+CHUNK_SIZE = 1024 * 1024        # default chunk size [bytes, uncompressed]
+FLUSH_INTERVAL = 1.0            # default: close the chunk in progress after this many wall seconds
 
 
 def _library_identifier() -> str:
@@ -94,6 +112,37 @@ def encode_json(message: Mapping[str, Any]) -> bytes:
 
 def _schema_bytes(schema: Mapping[str, Any]) -> bytes:
     return json.dumps(schema, separators=(",", ":"), allow_nan=False).encode("utf-8")
+
+
+@contextlib.contextmanager
+def _interrupts_deferred():
+    """Hold SIGINT while a record is written; deliver it (KeyboardInterrupt) right after.
+
+    Only the main thread can install signal handlers; elsewhere this does nothing."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    try:
+        previous = signal.getsignal(signal.SIGINT)
+    except (ValueError, OSError):  # pragma: no cover - no signal support
+        yield
+        return
+    if previous is None:  # installed from C: leave it alone
+        yield
+        return
+    pending: list[int] = []
+    signal.signal(signal.SIGINT, lambda signum, frame: pending.append(signum))
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)
+        if pending:
+            if previous is signal.SIG_IGN:
+                pass
+            elif previous is signal.SIG_DFL:
+                os.kill(os.getpid(), signal.SIGINT)
+            elif callable(previous):
+                previous(signal.SIGINT, None)  # default_int_handler raises KeyboardInterrupt
 
 
 # --------------------------------------------------------------------------------------------
@@ -161,9 +210,26 @@ class McapOutput:
 
     ``metadata`` (str -> str) is stored as the MCAP metadata record ``"sphgraph"``.  Call
     :meth:`close` (idempotent) or use as a context manager to finish the file with its summary.
+
+    ``chunk_size`` [bytes, uncompressed] bounds the memory held by the writer and the data a
+    crash can lose; ``flush_interval`` [s of wall time, 0 = never] closes the chunk in
+    progress when a message arrives that long after the last write, so a slow run also reaches
+    the disk regularly.  ``None`` means the module's ``CHUNK_SIZE`` / ``FLUSH_INTERVAL``
+    (read at construction).  ``clock`` is the wall clock (a test may pass its own).
     """
 
-    def __init__(self, directory: Path | str, metadata: Mapping[str, str] | None = None):
+    def __init__(self, directory: Path | str, metadata: Mapping[str, str] | None = None, *,
+                 chunk_size: int | None = None, flush_interval: float | None = None,
+                 clock=_time.monotonic):
+        chunk_size = CHUNK_SIZE if chunk_size is None else int(chunk_size)
+        if chunk_size < 1:
+            raise ValueError(f"chunk_size must be >= 1 byte, got {chunk_size}")
+        flush_interval = FLUSH_INTERVAL if flush_interval is None else float(flush_interval)
+        if flush_interval < 0:
+            raise ValueError(f"flush_interval must be >= 0 seconds, got {flush_interval}")
+        self.chunk_size = chunk_size
+        self.flush_interval = float(flush_interval) if flush_interval else None
+        self._clock = clock
         self.directory = Path(directory)
         self.directory.mkdir(parents=True, exist_ok=True)
         self.path = self.directory / MCAP_FILENAME
@@ -171,7 +237,7 @@ class McapOutput:
         self._file = open(self.path, "wb")
         self._writer = Writer(
             self._file,
-            chunk_size=CHUNK_SIZE,
+            chunk_size=chunk_size,
             compression=CompressionType.ZSTD,
             index_types=IndexType.ALL,
             repeat_channels=True,
@@ -189,6 +255,7 @@ class McapOutput:
             self._writer.start(profile="", library=_library_identifier())
             self._writer.add_metadata(METADATA_NAME, meta)
             self._file.flush()
+            self._last_write = self._clock()
         except BaseException:
             self._file.close()
             raise
@@ -245,16 +312,23 @@ class McapOutput:
     def add_metadata(self, name: str, data: Mapping[str, str]) -> None:
         """Write another metadata record (e.g. the run's final status)."""
         self._check_open()
-        self._writer.add_metadata(name, self._check_metadata(name, data))
-        self._file.flush()
+        data = self._check_metadata(name, data)
+        with _interrupts_deferred():
+            self._writer.add_metadata(name, data)
+            self._file.flush()
 
     def flush(self) -> None:
         """Write out the chunk in progress and flush the file (costs compression ratio)."""
         self._check_open()
+        with _interrupts_deferred():
+            self._flush()
+
+    def _flush(self) -> None:
         flush = getattr(self._writer, "flush", None)  # mcap >= 1.3
         if flush is not None:
             flush()
         self._file.flush()
+        self._last_write = self._clock()
 
     @property
     def closed(self) -> bool:
@@ -265,12 +339,14 @@ class McapOutput:
         if self._closed:
             return
         self._closed = True
-        try:
-            self._writer.finish()
-        finally:
-            self._file.close()
-            for table in self._tables.values():
-                table.close()
+        with _interrupts_deferred():
+            try:
+                self._writer.finish()
+                self._file.flush()
+            finally:
+                self._file.close()
+                for table in self._tables.values():
+                    table.close()
 
     def __enter__(self) -> "McapOutput":
         return self
@@ -282,13 +358,21 @@ class McapOutput:
 
     def _add_message(self, channel: McapChannel, ns: int, data: bytes, sequence: int) -> None:
         self._check_open()
-        self._writer.add_message(
-            channel_id=channel.channel_id,
-            log_time=ns,
-            data=data,
-            publish_time=ns,
-            sequence=sequence,
-        )
+        with _interrupts_deferred():
+            before = self._file.tell()
+            self._writer.add_message(
+                channel_id=channel.channel_id,
+                log_time=ns,
+                data=data,
+                publish_time=ns,
+                sequence=sequence,
+            )
+            if self._file.tell() != before:  # the writer closed a chunk: hand it to the OS now
+                self._file.flush()
+                self._last_write = self._clock()
+            elif (self.flush_interval is not None
+                  and self._clock() - self._last_write >= self.flush_interval):
+                self._flush()
 
     def _check_open(self) -> None:
         if self._closed:

@@ -8,13 +8,22 @@ from __future__ import annotations
 
 import json
 import struct
+from dataclasses import dataclass, field
+from io import BytesIO
 from pathlib import Path
 from typing import IO, Any, Iterable, Iterator
 
+from mcap.data_stream import ReadDataStream
 from mcap.exceptions import McapError
+from mcap.opcode import Opcode
 from mcap.reader import McapReader, make_reader
+from mcap.records import Channel, Chunk, Message, Metadata, Schema
+from mcap.stream_reader import breakup_chunk
 
-__all__ = ["McapReadError", "read_messages", "read_metadata", "summary"]
+MCAP0_MAGIC = b"\x89MCAP0\r\n"
+
+__all__ = ["McapReadError", "read_messages", "read_metadata", "summary", "recover_messages",
+           "RecoveredMessages", "RecoveryReport", "TopicRecovery"]
 
 # What the mcap package (and the decompressors under it) raise on a damaged or foreign file.
 _PARSE_ERRORS: tuple[type[BaseException], ...] = (
@@ -59,8 +68,34 @@ def _open(path: str | Path) -> tuple[IO[bytes], McapReader]:
         reader.get_header()
     except _PARSE_ERRORS as exc:
         f.close()
+        if _has_magic(p):
+            raise McapReadError(f"{p}: truncated MCAP file: it ends inside its header, nothing "
+                                "could be read") from exc
         raise McapReadError(f"{p}: not an MCAP file ({_describe(exc)})") from exc
     return f, reader
+
+
+def _has_magic(p: Path) -> bool:
+    try:
+        with open(p, "rb") as f:
+            return f.read(len(MCAP0_MAGIC)) == MCAP0_MAGIC
+    except OSError:
+        return False
+
+
+def _check_mcap_file(p: Path) -> None:
+    """Exists, is a file, starts with the MCAP magic (else McapReadError)."""
+    if not p.exists():
+        raise McapReadError(f"{p}: no such file")
+    if p.is_dir():
+        raise McapReadError(f"{p}: is a directory, not an MCAP file")
+    try:
+        with open(p, "rb") as f:
+            magic = f.read(len(MCAP0_MAGIC))
+    except OSError as exc:
+        raise McapReadError(f"{p}: cannot open: {exc.strerror or exc}") from exc
+    if magic != MCAP0_MAGIC:
+        raise McapReadError(f"{p}: not an MCAP file (it does not start with the MCAP magic)")
 
 
 def _topic_filter(topics: str | Iterable[str] | None) -> list[str] | None:
@@ -120,18 +155,34 @@ def _iter_messages(
 
 def read_metadata(path: str | Path) -> dict[str, dict[str, str]]:
     """All metadata records as ``{record name: {key: value}}``; records sharing a name are
-    merged in file order (later keys win)."""
+    merged in file order (later keys win).  A truncated file is scanned from the start, so the
+    metadata written before the first message is found even when the run was killed."""
     p = Path(path)
     f, reader = _open(p)
     out: dict[str, dict[str, str]] = {}
     try:
-        for record in reader.iter_metadata():
-            out.setdefault(record.name, {}).update(record.metadata)
-    except _PARSE_ERRORS as exc:
-        raise McapReadError(f"{p}: truncated or corrupt MCAP file, cannot read metadata ({_describe(exc)})") from exc
+        try:
+            reader.get_summary()
+            for record in reader.iter_metadata():
+                out.setdefault(record.name, {}).update(record.metadata)
+            return out
+        except _PARSE_ERRORS:
+            pass
     finally:
         f.close()
-    return out
+    rec = recover_messages(p)
+    for _ in rec.raw():
+        pass
+    return rec.report.metadata
+
+
+def _topic_entry(schema: Any, ch: Any) -> dict[str, Any]:
+    return {
+        "schema": schema.name if schema else None,
+        "schema_encoding": schema.encoding if schema else "",
+        "message_encoding": ch.message_encoding,
+        "count": 0,
+    }
 
 
 def summary(path: str | Path) -> dict[str, Any]:
@@ -141,29 +192,26 @@ def summary(path: str | Path) -> dict[str, Any]:
          "topics": {topic: {"schema": name or None, "schema_encoding": str,
                             "message_encoding": str, "count": int}},
          "message_count": int, "start_time": s or None, "end_time": s or None,
-         "duration": s (0.0 when empty), "chunk_count": int, "metadata": [record names]}
+         "duration": s (0.0 when empty), "chunk_count": int, "metadata": [record names],
+         "complete": bool, "damage": None or one line saying what was recovered}
 
-    Uses the summary section; a file without one is scanned linearly instead.
+    Uses the summary section; a file without one (killed, truncated) is scanned from the start
+    up to its last complete chunk instead, and ``complete`` is False.
     """
     p = Path(path)
     f, reader = _open(p)
     try:
         header = reader.get_header()
-        summ = reader.get_summary()
+        try:
+            summ = reader.get_summary()
+        except _PARSE_ERRORS:
+            summ = None
         topics: dict[str, dict[str, Any]] = {}
         if summ is not None and summ.statistics is not None:
             counts = summ.statistics.channel_message_counts
             for cid, ch in summ.channels.items():
                 schema = summ.schemas.get(ch.schema_id) if ch.schema_id else None
-                entry = topics.setdefault(
-                    ch.topic,
-                    {
-                        "schema": schema.name if schema else None,
-                        "schema_encoding": schema.encoding if schema else "",
-                        "message_encoding": ch.message_encoding,
-                        "count": 0,
-                    },
-                )
+                entry = topics.setdefault(ch.topic, _topic_entry(schema, ch))
                 entry["count"] += int(counts.get(cid, 0))
             stats = summ.statistics
             total = int(stats.message_count)
@@ -171,26 +219,22 @@ def summary(path: str | Path) -> dict[str, Any]:
             end = stats.message_end_time / 1e9 if total else None
             chunk_count = int(stats.chunk_count)
             metadata_names = [m.name for m in summ.metadata_indexes]
-        else:  # no summary section: read everything
-            total, start_ns, end_ns = 0, None, None
-            for schema, ch, msg in reader.iter_messages(log_time_order=False):
-                entry = topics.setdefault(
-                    ch.topic,
-                    {
-                        "schema": schema.name if schema else None,
-                        "schema_encoding": schema.encoding if schema else "",
-                        "message_encoding": ch.message_encoding,
-                        "count": 0,
-                    },
-                )
+            complete, damage = True, None
+        else:  # no (readable) summary section: scan what is there
+            rec = recover_messages(p)
+            start_ns = end_ns = None
+            for schema, ch, msg in rec.raw():
+                entry = topics.setdefault(ch.topic, _topic_entry(schema, ch))
                 entry["count"] += 1
-                total += 1
                 start_ns = msg.log_time if start_ns is None else min(start_ns, msg.log_time)
                 end_ns = msg.log_time if end_ns is None else max(end_ns, msg.log_time)
+            total = rec.report.message_count
             start = start_ns / 1e9 if start_ns is not None else None
             end = end_ns / 1e9 if end_ns is not None else None
-            chunk_count = len(summ.chunk_indexes) if summ is not None else 0
-            metadata_names = [m.name for m in reader.iter_metadata()]
+            chunk_count = rec.report.chunks
+            metadata_names = list(rec.report.metadata)
+            complete = rec.report.complete and not rec.report.bad_chunks
+            damage = None if complete else rec.report.describe()
     except _PARSE_ERRORS as exc:
         raise McapReadError(f"{p}: truncated or corrupt MCAP file ({_describe(exc)})") from exc
     finally:
@@ -206,4 +250,232 @@ def summary(path: str | Path) -> dict[str, Any]:
         "duration": (end - start) if total else 0.0,
         "chunk_count": chunk_count,
         "metadata": metadata_names,
+        "complete": complete,
+        "damage": damage,
     }
+
+
+# --------------------------------------------------------------------------------------------
+# Damaged files: a linear scan that keeps every complete chunk
+#
+# A run killed mid-way (SIGKILL, power loss) leaves a file without data end, summary and
+# footer, and possibly a last record cut in the middle.  ``recover_messages`` reads such a file
+# from the start, record by record (each record is opcode u8 + length u64 + body), and yields
+# the messages of every record that is whole: a chunk is used only when its whole record is in
+# the file and it decompresses with a matching CRC.  It stops at the first record that does not
+# fit in the file (the truncation point) and skips chunks whose data is corrupt but whose
+# framing is intact.  The report says what was recovered, per topic, up to which time.
+
+
+@dataclass
+class TopicRecovery:
+    """Messages recovered on one topic: count and first/last log time [s]."""
+
+    schema: str | None
+    count: int = 0
+    first_time: float | None = None
+    last_time: float | None = None
+
+
+@dataclass
+class RecoveryReport:
+    """What a linear scan of an MCAP file found (filled in while iterating)."""
+
+    path: str
+    file_size: int
+    complete: bool = False           # footer and closing magic found: the file was finished
+    chunks: int = 0                  # complete chunks whose messages were read
+    bad_chunks: list[tuple[int, str]] = field(default_factory=list)  # (offset, why) skipped
+    stopped_at: int | None = None    # byte offset where reading stopped (None: read to the end)
+    reason: str | None = None        # why it stopped early
+    readable_until: int = 0          # byte offset just after the last whole record
+    topics: dict[str, TopicRecovery] = field(default_factory=dict)
+    metadata: dict[str, dict[str, str]] = field(default_factory=dict)
+
+    @property
+    def message_count(self) -> int:
+        return sum(t.count for t in self.topics.values())
+
+    @property
+    def damaged(self) -> bool:
+        return not self.complete or bool(self.bad_chunks)
+
+    @property
+    def last_time(self) -> float | None:
+        times = [t.last_time for t in self.topics.values() if t.last_time is not None]
+        return max(times) if times else None
+
+    def describe(self) -> str:
+        """One line: what happened to the file and what was recovered."""
+        name = self.path
+        if self.complete and not self.bad_chunks:
+            state = "complete"
+        elif self.complete:
+            state = "finished, but with corrupt chunks"
+        elif self.stopped_at is not None:
+            state = (f"truncated or corrupt at byte {self.stopped_at} of {self.file_size} "
+                     f"({self.reason})")
+        else:
+            state = f"ends after {self.file_size} bytes without a summary or footer (not closed)"
+        if self.bad_chunks:
+            state += f"; skipped {len(self.bad_chunks)} corrupt chunk(s) at byte " + ", ".join(
+                str(o) for o, _ in self.bad_chunks[:3]) + ("..." if len(self.bad_chunks) > 3 else "")
+        if not self.message_count:
+            return f"{name}: {state}; no message could be recovered"
+        per_topic = ", ".join(
+            f"{topic} {t.count} (to t = {t.last_time:.6g} s)" for topic, t in self.topics.items())
+        what = "read" if not self.damaged else "recovered"
+        return (f"{name}: {state}; {what} {self.message_count} messages in {self.chunks} complete "
+                f"chunk(s): {per_topic}")
+
+
+class RecoveredMessages:
+    """Iterator over ``(topic, log_time_seconds, decoded_json)`` of a possibly damaged file, in
+    file order; ``report`` (a :class:`RecoveryReport`) is complete once iteration has ended.
+    ``raw()`` yields ``(schema, channel, message)`` mcap records instead."""
+
+    def __init__(self, path: str | Path, topics: str | Iterable[str] | None = None):
+        self.path = Path(path)
+        self._topics = _topic_filter(topics)
+        _check_mcap_file(self.path)
+        self.report = RecoveryReport(path=str(self.path), file_size=self.path.stat().st_size)
+        self._used = False
+
+    def raw(self) -> Iterator[tuple[Any, Any, Any]]:
+        if self._used:
+            raise RuntimeError("RecoveredMessages can be iterated once; make a new one")
+        self._used = True
+        wanted = set(self._topics) if self._topics is not None else None
+        for schema, channel, message in _scan(self.path, self.report):
+            if wanted is None or channel.topic in wanted:
+                yield schema, channel, message
+
+    def __iter__(self) -> Iterator[tuple[str, float, dict[str, Any]]]:
+        for _schema, channel, message in self.raw():
+            if channel.message_encoding != "json":
+                continue
+            try:
+                decoded = json.loads(message.data)
+            except (ValueError, UnicodeDecodeError):
+                continue
+            yield channel.topic, message.log_time / 1e9, decoded
+
+
+def recover_messages(path: str | Path, topics: str | Iterable[str] | None = None) -> RecoveredMessages:
+    """Read the messages of a finished, truncated or corrupt file up to its last complete chunk.
+
+        rec = recover_messages("runs/db/run.mcap", "/keyframes")
+        for topic, t, msg in rec:
+            ...
+        if rec.report.damaged:
+            print(rec.report.describe())   # "... recovered 12 messages ...: /keyframes 12 (to t = 0.4 s)"
+
+    Raises :class:`McapReadError` only when the file is missing or is not MCAP at all."""
+    return RecoveredMessages(path, topics)
+
+
+_HEADER = struct.Struct("<BQ")
+
+
+def _scan(path: Path, report: RecoveryReport) -> Iterator[tuple[Any, Any, Any]]:
+    schemas: dict[int, Any] = {}
+    channels: dict[int, Any] = {}
+    size = report.file_size
+    with open(path, "rb") as f:
+        magic = f.read(len(MCAP0_MAGIC))
+        if magic != MCAP0_MAGIC:
+            report.stopped_at, report.reason = 0, "no MCAP magic"
+            return
+        offset = len(MCAP0_MAGIC)
+        report.readable_until = offset
+        in_data = True
+        while True:
+            head = f.read(_HEADER.size)
+            if not head:
+                return  # ends cleanly between records, but without a footer
+            if len(head) < _HEADER.size:
+                report.stopped_at, report.reason = offset, "record header cut short"
+                return
+            opcode, length = _HEADER.unpack(head)
+            if length > size - offset - _HEADER.size:
+                report.stopped_at = offset
+                report.reason = (f"{_opcode_name(opcode)} record of {length} bytes does not fit "
+                                 f"in the {size - offset - _HEADER.size} bytes left")
+                return
+            body = f.read(length)
+            if len(body) < length:  # the file shrank under us
+                report.stopped_at, report.reason = offset, "file ends inside a record"
+                return
+            start, offset = offset, offset + _HEADER.size + length
+            stream = ReadDataStream(BytesIO(body))
+            try:
+                if opcode == Opcode.FOOTER:
+                    report.readable_until = offset
+                    if f.read(len(MCAP0_MAGIC)) == MCAP0_MAGIC:
+                        report.complete = True
+                    else:
+                        report.stopped_at, report.reason = offset, "closing magic missing"
+                    return
+                if not in_data:
+                    report.readable_until = offset
+                    continue  # summary section: nothing more to take
+                if opcode == Opcode.DATA_END:
+                    in_data = False
+                elif opcode == Opcode.CHUNK:
+                    chunk = Chunk.read(stream)
+                    try:
+                        records = breakup_chunk(chunk, validate_crc=True)
+                    except _PARSE_ERRORS as exc:
+                        report.bad_chunks.append((start, _describe(exc)))
+                        report.readable_until = offset
+                        continue
+                    report.chunks += 1
+                    for rec in records:
+                        yield from _take(rec, schemas, channels, report)
+                elif opcode in (Opcode.SCHEMA, Opcode.CHANNEL, Opcode.MESSAGE, Opcode.METADATA):
+                    rec = _read_top_level(opcode, stream, length)
+                    yield from _take(rec, schemas, channels, report)
+            except _PARSE_ERRORS as exc:
+                report.stopped_at = start
+                report.reason = f"corrupt {_opcode_name(opcode)} record ({_describe(exc)})"
+                return
+            report.readable_until = offset
+
+
+def _opcode_name(opcode: int) -> str:
+    try:
+        return Opcode(opcode).name.lower()
+    except ValueError:
+        return f"unknown (opcode {opcode:#x})"
+
+
+def _read_top_level(opcode: int, stream: ReadDataStream, length: int) -> Any:
+    if opcode == Opcode.SCHEMA:
+        return Schema.read(stream)
+    if opcode == Opcode.CHANNEL:
+        return Channel.read(stream)
+    if opcode == Opcode.MESSAGE:
+        return Message.read(stream, length)
+    return Metadata.read(stream)
+
+
+def _take(rec: Any, schemas: dict, channels: dict, report: RecoveryReport):
+    if isinstance(rec, Schema):
+        schemas[rec.id] = rec
+    elif isinstance(rec, Channel):
+        channels[rec.id] = rec
+    elif isinstance(rec, Metadata):
+        report.metadata.setdefault(rec.name, {}).update(rec.metadata)
+    elif isinstance(rec, Message):
+        channel = channels.get(rec.channel_id)
+        if channel is None:
+            return  # its channel record was lost: nothing can decode it
+        schema = schemas.get(channel.schema_id)
+        t = rec.log_time / 1e9
+        entry = report.topics.get(channel.topic)
+        if entry is None:
+            entry = report.topics[channel.topic] = TopicRecovery(schema.name if schema else None)
+        entry.count += 1
+        entry.first_time = t if entry.first_time is None else min(entry.first_time, t)
+        entry.last_time = t if entry.last_time is None else max(entry.last_time, t)
+        yield schema, channel, rec

@@ -44,9 +44,9 @@ class Prepared:
 
 
 def prepare(graph: str | Path | GraphFile, sets: Sequence[str] = (),
-            registry: Registry | None = None) -> Prepared:
+            registry: Registry | None = None, source: str | None = None) -> Prepared:
     """Load, apply overrides, validate and plan (raises GraphError listing every problem)."""
-    source = str(graph) if not isinstance(graph, GraphFile) else "<graph>"
+    source = source or (str(graph) if not isinstance(graph, GraphFile) else "<graph>")
     spec = graph if isinstance(graph, GraphFile) else load_graph(graph)
     if sets:
         spec = apply_overrides(spec, sets)
@@ -109,3 +109,38 @@ def profile_table(prep: Prepared, result: RunResult) -> str:
 
 def dump_json(obj: Any) -> str:
     return json.dumps(obj, indent=2)
+
+
+def graph_from_mcap(path: str | Path) -> GraphFile:
+    """The resolved graph a run stored in its log (metadata record ``sphgraph``, key ``graph``),
+    with the stored ``seed`` and ``end_time`` of that run applied, so that running it again
+    reproduces the run.  A truncated log works too (the metadata is written before the first
+    message).  Raises ``McapReadError`` (missing, not MCAP, no graph) or ``GraphError``."""
+    from graph.loader import graph_from_dict
+    from runtime.mcap_read import McapReadError, read_metadata
+
+    p = Path(path)
+    meta = read_metadata(p).get("sphgraph")
+    if not meta or "graph" not in meta:
+        raise McapReadError(f"{p}: no graph stored in this log (metadata record 'sphgraph', "
+                            "key 'graph')")
+    try:
+        data = json.loads(meta["graph"])
+    except ValueError as e:
+        raise McapReadError(f"{p}: the stored graph is not valid JSON ({e})") from None
+    updates: dict[str, Any] = {}
+    for key, kind in (("seed", int), ("end_time", float)):
+        if key in meta:
+            try:
+                updates[key] = kind(meta[key])
+            except ValueError:
+                raise McapReadError(f"{p}: stored {key} {meta[key]!r} is not a number") from None
+    if isinstance(data, dict) and updates:
+        data["run"] = {**(data.get("run") or {}), **updates}
+    return graph_from_dict(data, f"{p} (stored graph)")
+
+
+def prepare_from_mcap(path: str | Path, sets: Sequence[str] = (),
+                      registry: Registry | None = None) -> Prepared:
+    """``prepare`` for the graph stored in a log (``sphgraph run --from FILE.mcap``)."""
+    return prepare(graph_from_mcap(path), sets, registry, source=f"{path} (stored graph)")

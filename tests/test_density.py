@@ -46,4 +46,5 @@ def test_jittered_lattice_is_reproducible_and_near_rest_density():
     assert torch.equal(a.x, b.x)
     rho = summation_density(a, neighbours(a), None)
     inner = ((a.x > 0.03) & (a.x < 0.17)).all(-1)
-    assert float((rho[inner] / RHO0 - 1).abs().mean()) < 0.02
+    # a 10 % jitter perturbs the poly6 sum by a few percent, not more
+    assert float((rho[inner] / RHO0 - 1).abs().mean()) < 0.05

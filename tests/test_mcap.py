@@ -391,3 +391,101 @@ def test_scalar_series_schema():
     }
     with pytest.raises(ValueError):
         scalar_series_schema("bad", {"a": "float"})
+
+
+# --------------------------------------------------------------------------------------------
+# Writer: chunk size, streaming, flush interval, interrupts
+
+
+def test_chunks_reach_the_disk_while_writing(tmp_path):
+    """Streamed: with 64 KiB chunks, before close() the file on disk already holds every chunk
+    but the one in progress, and the mcap package's own stream reader parses it."""
+    from mcap.records import Chunk
+    from mcap.stream_reader import StreamReader
+
+    rng = np.random.default_rng(1)
+    out = McapOutput(tmp_path, META, chunk_size=64 * 1024, flush_interval=0)
+    ch = out.channel("/particles", "foxglove.PointCloud", POINTCLOUD_SCHEMA)
+    raw_total = 0
+    for i in range(30):
+        data = pointcloud_message(i / 30, _cloud(rng, 2000))  # ~43 KB of JSON each
+        ch.write(i / 30, data)
+        raw_total += len(json.dumps(data))
+    on_disk = (tmp_path / "run.mcap").read_bytes()
+    chunks = []
+    try:
+        for rec in StreamReader(__import__("io").BytesIO(on_disk), emit_chunks=True).records:
+            if isinstance(rec, Chunk):
+                chunks.append(rec)
+    except Exception:
+        pass  # no footer yet: the reader runs off the end
+    in_chunks = sum(c.uncompressed_size for c in chunks)
+    assert len(chunks) >= 10
+    assert in_chunks >= raw_total - 2 * 64 * 1024   # at most the chunk in progress is held
+    out.close()
+    with open(tmp_path / "run.mcap", "rb") as f:
+        summ = make_reader(f).get_summary()
+    assert summ.statistics.message_count == 30
+    assert max(c.uncompressed_size for c in summ.chunk_indexes) < 64 * 1024 + 50_000
+
+
+def test_flush_interval_closes_chunks_by_wall_time(tmp_path):
+    now = [0.0]
+    out = McapOutput(tmp_path, {}, flush_interval=2.0, clock=lambda: now[0])
+    ch = out.channel("/m", "m", FRONT_SCHEMA)
+    for i in range(10):           # 10 messages, 1 "second" apart
+        now[0] += 1.0
+        ch.write(i * 0.1, {"time": i * 0.1, "x_front": float(i)})
+    out.close()
+    with open(tmp_path / "run.mcap", "rb") as f:
+        summ = make_reader(f).get_summary()
+    # a chunk every 2 s of wall time: messages 2, 4, 6, 8, 10 close one each
+    assert summ.statistics.chunk_count == 5
+    assert [m["x_front"] for _, _, m in read_messages(tmp_path / "run.mcap")] == list(range(10))
+    with pytest.raises(ValueError):
+        McapOutput(tmp_path / "b", {}, chunk_size=0)
+    with pytest.raises(ValueError):
+        McapOutput(tmp_path / "c", {}, flush_interval=-1)
+
+
+def test_sigint_during_a_write_is_held_until_the_record_is_whole(tmp_path, monkeypatch):
+    """A Ctrl-C that lands inside the writer's add_message is delivered after it: the message
+    is complete, KeyboardInterrupt follows, and close() finishes a valid file."""
+    import os
+    import signal
+
+    from mcap.writer import Writer
+
+    real = Writer.add_message
+    fired = []
+
+    def add_message_with_interrupt(self, *a, **kw):
+        if not fired:
+            fired.append(1)
+            os.kill(os.getpid(), signal.SIGINT)   # handled while we are still inside
+        return real(self, *a, **kw)
+
+    monkeypatch.setattr(Writer, "add_message", add_message_with_interrupt)
+    out = McapOutput(tmp_path, {})
+    ch = out.channel("/m", "m", FRONT_SCHEMA)
+    with pytest.raises(KeyboardInterrupt):
+        try:
+            ch.write(0.0, {"time": 0.0, "x_front": 1.0})
+        finally:
+            out.close()
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    (_, t, msg), = read_messages(tmp_path / "run.mcap")
+    assert msg == {"time": 0.0, "x_front": 1.0}
+    assert summary(tmp_path / "run.mcap")["complete"] is True
+
+
+def test_exception_while_logging_still_finishes_the_file(tmp_path):
+    with pytest.raises(RuntimeError):
+        with McapOutput(tmp_path, META) as out:
+            ch = out.channel("/m", "m", FRONT_SCHEMA)
+            ch.write(0.5, {"time": 0.5, "x_front": 2.0})
+            raise RuntimeError("a node failed")
+    with open(tmp_path / "run.mcap", "rb") as f:
+        reader = make_reader(f)
+        assert reader.get_summary().statistics.message_count == 1
+        assert [m.metadata for m in reader.iter_metadata()] == [META]

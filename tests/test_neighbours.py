@@ -15,7 +15,11 @@ import numpy as np
 import pytest
 import torch
 
-from nodes.search import BACKENDS, NeighbourOverflowError, radius_pairs
+import dataclasses
+
+import nodes.search.cell_list as cell_list
+from nodes.search import (BACKENDS, CellIndex, NeighbourOverflowError, build_index, query_index,
+                          radius_pairs)
 from nodes.search.brute import radius_pairs_brute
 from nodes.search.cell_list import _QUANT, COLUMN_DIVISIONS, _padded_radius, radius_pairs_cell_list
 
@@ -285,6 +289,203 @@ def test_max_neighbors_ignored_by_cell_list():
     x = random_points(400, 14, scale=1.0)
     a = radius_pairs(x, None, 0.5, max_neighbors=1)
     assert_same(a, radius_pairs_brute(x, None, 0.5))
+
+
+# -- two-phase API: build_index once, query_index many times ------------------------------------
+
+# build-time knobs (build_index) and query-time knobs (query_index) covering every path
+INDEX_VARIANTS = [
+    ({}, {}),
+    ({"sparse": True}, {}),
+    ({}, {"candidate_chunk": 97, "query_block": 13}),
+    ({"column_divisions": 1, "row_divisions": 1}, {}),
+    ({"column_divisions": 3, "row_divisions": 3, "sparse": True}, {"candidate_chunk": 300}),
+]
+
+
+def walls(spacing=0.05, layers=2):
+    """Static wall samples: the floor and two side walls of a box, a few layers thick."""
+    k = torch.arange(0, 1.0 + 1e-6, spacing)
+    d = -torch.arange(layers, dtype=torch.float32) * spacing - spacing / 2
+    a, b, c = torch.meshgrid(k, k, d, indexing="ij")
+    floor = torch.stack([a, b, c], -1).reshape(-1, 3)
+    return torch.cat([floor, floor[:, [2, 0, 1]], floor[:, [0, 2, 1]]]).float()
+
+
+@pytest.mark.parametrize("build_kw,query_kw", INDEX_VARIANTS)
+@pytest.mark.parametrize("seed", [0, 1])
+def test_query_index_random(build_kw, query_kw, seed):
+    s = random_points(500, seed + 20, scale=5.0, offset=-2.0)
+    for r in (0.3, 0.9):
+        index = build_index(s, r, **build_kw)
+        for q in (random_points(400, seed + 30, scale=7.0, offset=-3.0),   # partly outside
+                  random_points(1, seed + 40), s[::3]):
+            assert_same(query_index(index, q, **query_kw), radius_pairs_brute(q, s, r))
+
+
+def test_cross_radius_pairs_is_build_plus_query():
+    s = random_points(900, 50, scale=4.0)
+    q = random_points(400, 51, scale=5.0, offset=-0.5)
+    got = radius_pairs(q, s, 0.5)
+    want = query_index(build_index(s, 0.5), q)
+    assert torch.equal(got[0], want[0]) and torch.equal(got[1], want[1])
+    assert_same(got, radius_pairs_brute(q, s, 0.5))
+
+
+@pytest.mark.parametrize("build_kw,query_kw", INDEX_VARIANTS[:3])
+def test_moving_queries_against_static_walls(build_kw, query_kw):
+    """The simulator's pattern: one index of the walls, queried by a fluid that moves each step."""
+    w = walls()
+    r = 0.125
+    index = build_index(w, r, **build_kw)
+    g = torch.Generator().manual_seed(3)
+    fluid = lattice(9, 0.06, origin=(0.02, 0.02, 0.01))
+    for step in range(4):
+        fluid = fluid + (torch.rand(fluid.shape, generator=g) - 0.45) * 0.05
+        assert_same(query_index(index, fluid, **query_kw), radius_pairs_brute(fluid, w, r))
+
+
+@pytest.mark.parametrize("build_kw,query_kw", INDEX_VARIANTS)
+def test_queries_outside_the_box(build_kw, query_kw):
+    s = random_points(500, 60, scale=2.0, offset=1.0)                     # in [1, 3]^3
+    r = 0.4
+    index = build_index(s, r, **build_kw)
+    lo, hi = s.min(0).values, s.max(0).values
+    # just outside each face, inside and outside the radius; then far away
+    near = []
+    for axis in range(3):
+        for side, ext in ((-1, lo), (1, hi)):
+            for gap in (0.1, 0.39, 0.399, 0.41, 1.0):
+                p = random_points(40, 61 + axis, scale=2.0, offset=1.0)
+                p[:, axis] = ext[axis] + side * gap
+                near.append(p)
+    near = torch.cat(near)
+    assert_same(query_index(index, near, **query_kw), radius_pairs_brute(near, s, r))
+    far = torch.tensor([[1e6, 2.0, 2.0], [2.0, -1e6, 2.0], [2.0, 2.0, 1e7], [-3e38, 3e38, 3e38],
+                        [3e38, 2.0, 2.0], [2.0, 2.0, -3.4e38], [-50.0, -50.0, -50.0]])
+    i, j = query_index(index, far, **query_kw)
+    assert i.numel() == 0 and j.numel() == 0
+    both = torch.cat([far, s[:5], far])                                   # far ones between
+    assert_same(query_index(index, both, **query_kw), radius_pairs_brute(both, s, r))
+    far64 = torch.tensor([[1e300, 0.0, 0.0], [0.0, -1e300, 1e300], [2.0, 2.0, 2.0]], dtype=torch.float64)
+    s64 = s.double()
+    index64 = build_index(s64, r, **build_kw)
+    assert_same(query_index(index64, far64, **query_kw), radius_pairs_brute(far64, s64, r))
+
+
+@pytest.mark.parametrize("kw", [{}, {"sparse": True}])
+def test_query_just_inside_and_outside_radius(kw):
+    r = 0.3
+    centres, shell = shell_points(12, r, seed=5)
+    index = build_index(centres, r, **kw)          # sources: the centres; queries: the shells
+    want = radius_pairs_brute(shell, centres, r)
+    assert want[0].numel() > 12 * 34 * 2
+    assert_same(query_index(index, shell), want)
+    assert_same(query_index(build_index(shell, r, **kw), centres), radius_pairs_brute(centres, shell, r))
+
+
+def test_query_index_empty():
+    e = torch.empty(0, 3)
+    s = random_points(50, 70)
+    for index in (build_index(s, 0.5), build_index(e, 0.5), build_index(e, 0.5, sparse=True)):
+        i, j = query_index(index, e)
+        assert i.dtype == torch.int64 and j.dtype == torch.int64 and i.numel() == j.numel() == 0
+    i, j = query_index(build_index(e, 0.5), s)                        # empty source
+    assert i.dtype == torch.int64 and i.numel() == 0 and j.numel() == 0
+    assert build_index(e, 0.5).num_sources == 0
+    i, j = query_index(build_index(s[:1], 0.5), s[:1])                # a single point: itself
+    assert i.tolist() == [0] and j.tolist() == [0]
+
+
+def test_query_index_repeated_and_immutable():
+    s = random_points(800, 71, scale=4.0)
+    q1, q2 = random_points(300, 72, scale=4.0), random_points(200, 73, scale=4.0)
+    index = build_index(s, 0.6)
+    grid = index._grid
+    snapshot = {k: v.clone() for k, v in vars(grid).items() if isinstance(v, torch.Tensor)}
+    snapshot.update(order=index._order.clone(), axes=[a.clone() for a in index._axes])
+    first = query_index(index, q1)
+    for q in (q2, q1, q2, q1):
+        got = query_index(index, q)
+        if q is q1:
+            assert torch.equal(got[0], first[0]) and torch.equal(got[1], first[1])
+    assert_same(first, radius_pairs_brute(q1, s, 0.6))
+    for k, v in vars(grid).items():                                    # nothing was modified
+        if isinstance(v, torch.Tensor):
+            assert torch.equal(v, snapshot[k]), k
+    assert torch.equal(index._order, snapshot["order"])
+    assert all(torch.equal(a, b) for a, b in zip(index._axes, snapshot["axes"]))
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        index.radius = 1.0
+    s.add_(10.0)                                                       # the index holds copies
+    assert torch.equal(query_index(index, q1)[1], first[1])
+    assert "800 sources" in repr(index)
+
+
+def test_query_index_argument_checks():
+    s = random_points(20, 74)
+    index = build_index(s, 0.5)
+    assert index.radius == 0.5 and index.num_sources == 20
+    assert index.dtype == torch.float32 and index.device == torch.device("cpu")
+    with pytest.raises(ValueError, match="float64"):
+        query_index(index, s.double())
+    with pytest.raises(ValueError, match="float32"):
+        query_index(build_index(s.double(), 0.5), s)
+    with pytest.raises(ValueError, match="meta"):                      # another device
+        query_index(index, torch.empty(5, 3, device="meta"))
+    with pytest.raises(ValueError, match="shape"):
+        query_index(index, s[:, :2])
+    with pytest.raises(ValueError, match="floating"):
+        query_index(index, s.long())
+    with pytest.raises(ValueError, match="CellIndex"):
+        query_index(s, s)
+    for bad in (math.nan, math.inf, -math.inf):
+        y = s.clone()
+        y[3, 1] = bad
+        with pytest.raises(ValueError, match="query has 1 particle"):
+            query_index(index, y)
+        with pytest.raises(ValueError, match="source has 1 particle"):
+            build_index(y, 0.5)
+    with pytest.raises(ValueError, match="non-finite"):
+        query_index(build_index(s.double(), 0.5), torch.tensor([[math.nan, 0.0, 0.0]], dtype=torch.float64))
+    big = torch.tensor([[1e308, 0.0, 0.0], [1e308, 1.0, 0.0], [0.0, 0.0, 0.0]], dtype=torch.float64)
+    assert_same(query_index(build_index(s.double(), 0.5), big), radius_pairs_brute(big, s.double(), 0.5))
+    for r in (0.0, -1.0, math.nan, math.inf):
+        with pytest.raises(ValueError, match="radius"):
+            build_index(s, r)
+    with pytest.raises(ValueError, match="shape"):
+        build_index(s[:, :2], 0.5)
+    with pytest.raises(ValueError, match=">= 1"):
+        query_index(index, s, candidate_chunk=0)
+
+
+def test_torch_code_paths(monkeypatch):
+    """The torch-only code that other devices run (sort, nonzero, pair keys), here on the CPU."""
+    monkeypatch.setattr(cell_list, "_USE_NUMPY", False)
+    x = random_points(400, 80, scale=4.0)
+    q = random_points(200, 81, scale=5.0, offset=-0.5)
+    for kw in ({}, {"sparse": True}, {"candidate_chunk": 301}):
+        assert_same(radius_pairs_cell_list(x, None, 0.6, **kw), radius_pairs_brute(x, None, 0.6))
+        assert_same(radius_pairs_cell_list(q, x, 0.6, **kw), radius_pairs_brute(q, x, 0.6))
+    assert_same(query_index(build_index(x, 0.6), q), radius_pairs_brute(q, x, 0.6))
+
+
+def test_wide_pair_keys():
+    """A self search of more than 65536 points needs 64-bit pair keys (n * 2**shift > 2**32)."""
+    n = 66000
+    x = random_points(n, 82, scale=19.0)                  # ~8 neighbours each at r = 0.6
+    i, j = radius_pairs(x, None, 0.6)
+    assert n << cell_list._shift(n) > 2**32 and i.numel() > 5 * n
+    assert_sorted(i, j)
+    assert as_set(i, j) == as_set(j, i)
+    # the rows of some points with neighbours, against a cross search (checked against brute
+    # force above), and a few of those against brute force itself
+    sub = torch.unique(i)[::50].contiguous()
+    wi, wj = radius_pairs(x[sub], x, 0.6)
+    keep = wj != sub[wi]                                  # a cross search keeps i == j
+    rows = torch.isin(i, sub)
+    assert_same((torch.searchsorted(sub, i[rows]), j[rows]), (wi[keep], wj[keep]))
+    assert_same(radius_pairs(x[sub[:100]], x, 0.6), radius_pairs_brute(x[sub[:100]], x, 0.6))
 
 
 # -- argument checks ------------------------------------------------------------------------------
