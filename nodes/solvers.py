@@ -17,6 +17,7 @@ from pydantic import Field
 from graph import Node, Port
 from nodes.eos import pressure_from_density
 from nodes.forces import pressure_acceleration
+from nodes.schemas import scalar_series_schema
 from nodes.timestep import TimeStepParams, choose_dt
 from nodes.types import BOUNDARY, NEIGHBOURS, PARTICLES, SCALAR_FIELD, TIME_STEP, VECTOR_FIELD
 
@@ -68,3 +69,41 @@ class WcsphSolver(Node):
                                          accel=a_np)
         dt = choose_dt(self.id, particles, a, q, ctx.next_stop, q.sound_speed)
         return {"accel": a, "pressure": p, "dt": dt}
+
+
+# -- shared by the iterative (incompressible) solvers -------------------------------------------
+
+SOLVER_STATS_TOPIC = "/solver/stats"
+SOLVER_STATS_FIELDS = {"time": "number", "iterations": "integer", "mean_density_error": "number",
+                       "max_density_error": "number", "dt": "number"}
+
+
+def open_stats_channel(ctx):
+    """The /solver/stats channel: one message per step (time, iterations, the mean and max
+    relative density error the step ends with, dt)."""
+    schema = scalar_series_schema("sphgraph.metrics.SolverStats", SOLVER_STATS_FIELDS)
+    return ctx.output.channel(SOLVER_STATS_TOPIC, "sphgraph.metrics.SolverStats", schema)
+
+
+def density_errors(rho: torch.Tensor, rho0: float) -> tuple[float, float]:
+    """(mean, max) of the compression error max(rho - rho0, 0) / rho0 over all particles: the
+    free surface is under-dense by construction and is not an error (Solenthaler & Pajarola 2009,
+    sec. 4, average density fluctuation)."""
+    if rho.numel() == 0:
+        return 0.0, 0.0
+    e = (rho - rho0).clamp_min(0.0) / rho0
+    mean, mx = torch.stack([e.mean(), e.max()]).tolist()
+    return mean, mx
+
+
+class SolverStats:
+    """Statistics of the last step, kept on the node (tests, benchmarks) and written to MCAP."""
+
+    def __init__(self, ctx):
+        self.channel = open_stats_channel(ctx)
+        self.last: dict | None = None
+
+    def write(self, time: float, iterations: int, mean: float, mx: float, dt: float) -> None:
+        self.last = {"time": time, "iterations": iterations, "mean_density_error": mean,
+                     "max_density_error": mx, "dt": dt}
+        self.channel.write(time, self.last)

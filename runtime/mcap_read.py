@@ -352,13 +352,19 @@ class RecoveredMessages:
 
     def __iter__(self) -> Iterator[tuple[str, float, dict[str, Any]]]:
         for _schema, channel, message in self.raw():
-            if channel.message_encoding != "json":
-                continue
-            try:
-                decoded = json.loads(message.data)
-            except (ValueError, UnicodeDecodeError):
-                continue
-            yield channel.topic, message.log_time / 1e9, decoded
+            decoded = decode_json(channel, message)
+            if decoded is not None:
+                yield channel.topic, message.log_time / 1e9, decoded
+
+
+def decode_json(channel: Any, message: Any) -> Any:
+    """The JSON payload of a message, or None when it is not (valid) JSON."""
+    if channel.message_encoding != "json":
+        return None
+    try:
+        return json.loads(message.data)
+    except (ValueError, UnicodeDecodeError):
+        return None
 
 
 def recover_messages(path: str | Path, topics: str | Iterable[str] | None = None) -> RecoveredMessages:

@@ -34,6 +34,7 @@ import numpy as np
 from nodes.schemas import POINTCLOUD_SCHEMA_NAME, SCENEUPDATE_SCHEMA_NAME, decode_pointcloud
 from runtime.mcap_read import (
     McapReadError,
+    decode_json,
     RecoveryReport,
     read_metadata,
     recover_messages,
@@ -254,11 +255,8 @@ class Log:
         rec = recover_messages(self.path, wanted)
         self.report = rec.report
         for schema, channel, message in rec.raw():
-            if channel.message_encoding != "json":
-                continue
-            try:
-                decoded = json.loads(message.data)
-            except (ValueError, UnicodeDecodeError):
+            decoded = decode_json(channel, message)
+            if decoded is None:
                 continue
             yield _typed(schema.name if schema else None, channel.topic,
                          message.log_time / 1e9, decoded, as_torch, device)
