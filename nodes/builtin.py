@@ -8,6 +8,7 @@ from nodes.integrators import SymplecticEuler
 from nodes.neighbours import NeighbourSearch
 from nodes.outputs import ParticleOutput
 from nodes.params import Resolution
+from nodes.pcisph import PcisphSolver
 from nodes.probes import DamFront
 from nodes.solvers import WcsphSolver
 from nodes.timestep import CflTimeStep
@@ -16,4 +17,5 @@ NODE_TYPES = [
     Resolution, FluidBox, Sphere, Merge, BoxTank, NeighbourSearch, DensitySummation,
     TaitEos, LinearEos, PressureForce, LaplacianViscosity, ArtificialViscosity, Gravity,
     CflTimeStep, WcsphSolver, SymplecticEuler, ParticleOutput, DamFront,
+    PcisphSolver,
 ]

@@ -21,6 +21,14 @@ def poly6(r2: torch.Tensor, h: float) -> torch.Tensor:
     return c * d * d * d
 
 
+def poly6_grad_scale(r: torch.Tensor, h: float) -> torch.Tensor:
+    """s(r) with grad W_poly6(dx) = s(|dx|) dx (Mueller et al. 2003, gradient of eq. 20):
+    grad W = -945 / (32 pi h^9) (h^2 - r^2)^2 dx."""
+    c = -945.0 / (32.0 * math.pi * h ** 9)
+    d = (h * h - r * r).clamp_min(0.0)
+    return c * d * d
+
+
 def poly6_zero(h: float) -> float:
     """W_poly6(0): a particle's own contribution to its density."""
     return 315.0 / (64.0 * math.pi * h ** 3)

@@ -27,28 +27,22 @@ The step has no acoustic limit: dt is the CFL condition on the spacing with the 
 """
 from __future__ import annotations
 
+import functools
 import math
 
 import torch
-from pydantic import Field
+from pydantic import Field, model_validator
 
 from graph import Node
 from nodes.density import summation_density
 from nodes.forces import pressure_acceleration
-from nodes.kernels import spiky_grad_scale
+from nodes.kernels import poly6_grad_scale, spiky_grad_scale
 from nodes.solvers import SOLVER_INPUTS, SOLVER_OUTPUTS, SolverStats, density_errors, total
 from nodes.timestep import TimeStepParams, choose_dt
 from nodes.types import Particles
 
 
-def poly6_grad_scale(r: torch.Tensor, h: float) -> torch.Tensor:
-    """s(r) with grad W_poly6(dx) = s(|dx|) dx (Mueller et al. 2003, gradient of eq. 20):
-    grad W = -945 / (32 pi h^9) (h^2 - r^2)^2 dx."""
-    c = -945.0 / (32.0 * math.pi * h ** 9)
-    d = (h * h - r * r).clamp_min(0.0)
-    return c * d * d
-
-
+@functools.lru_cache(maxsize=16)
 def prototype_gradient_sums(spacing: float, support: float) -> tuple[float, float]:
     """(|sum_j gradW_ij . sum_j gradW'_ij|, sum_j gradW_ij . gradW'_ij) over a prototype particle's
     full neighbourhood: the cubic lattice of the spacing, within the kernel support."""
@@ -70,6 +64,14 @@ def pcisph_delta(p: Particles, dt: float) -> float:
     return -1.0 / (beta * (-sum_dot - dot_sum))
 
 
+def predicted_density(p: Particles, nb, boundary, a_np, a_p, dt: float):
+    """v* = v + dt (a_np + a_p), x* = x + dt v* (the integrator's update); the summation density
+    at x* with the step's neighbour list, and its (mean, max) compression error."""
+    x_star = p.x + dt * (p.v + dt * (a_np + a_p))
+    rho_star = summation_density(p, nb, boundary, x=x_star)
+    return (rho_star, *density_errors(rho_star, p.rest_density))
+
+
 class PcisphParams(TimeStepParams):
     cfl: float = Field(0.4, gt=0, le=1.0, description="CFL factor lambda in dt <= lambda d / max|v| "
                        "(no acoustic limit)")
@@ -80,6 +82,12 @@ class PcisphParams(TimeStepParams):
     min_iterations: int = Field(3, ge=1, le=1000, description="iterations at least")
     max_iterations: int = Field(50, ge=1, le=1000, description="iterations at most (the step "
                                 "goes on with the error reached, logged on /solver/stats)")
+
+    @model_validator(mode="after")
+    def _bounds(self):
+        if self.min_iterations > self.max_iterations:
+            raise ValueError("min_iterations must not exceed max_iterations")
+        return self
 
 
 class PcisphSolver(Node):
@@ -97,24 +105,18 @@ class PcisphSolver(Node):
 
     def run(self, ctx, particles, neighbours, density, accel, boundary=None):
         q, p, nb = self.params, particles, neighbours
-        if q.min_iterations > q.max_iterations:
-            raise ValueError(f"{self.id}: min_iterations > max_iterations")
         rho0 = p.rest_density
         a_np = total(accel, p.x)
         dt = choose_dt(self.id, p, a_np, q, ctx.next_stop)
         delta = pcisph_delta(p, dt.dt)
         pressure = torch.zeros_like(density)
         a_p = torch.zeros_like(p.x)
-        k, mean, mx = 0, math.inf, math.inf
-        while k < q.max_iterations:
-            v_star = p.v + dt.dt * (a_np + a_p)
-            x_star = p.x + dt.dt * v_star
-            rho_star = summation_density(p, nb, boundary, x=x_star)
-            mean, mx = density_errors(rho_star, rho0)
-            if k >= q.min_iterations and mean < q.eta:
-                break
+        rho_star, mean, mx = predicted_density(p, nb, boundary, a_np, a_p, dt.dt)
+        k = 0
+        while k < q.max_iterations and not (k >= q.min_iterations and mean < q.eta):
             pressure = (pressure + delta * (rho_star - rho0)).clamp_min(0.0)
             a_p = pressure_acceleration(p, nb, boundary, density, pressure, accel=a_np)
+            rho_star, mean, mx = predicted_density(p, nb, boundary, a_np, a_p, dt.dt)
             k += 1
         self.stats.write(p.time, k, mean, mx, dt.dt)
         return {"accel": a_np + a_p, "pressure": pressure, "dt": dt}
