@@ -6,8 +6,6 @@ Negative pressures (under-dense free surface) are clamped to 0 unless ``allow_te
 """
 from __future__ import annotations
 
-from typing import Literal
-
 import torch
 from pydantic import Field
 
@@ -68,6 +66,3 @@ class LinearEos(_EosNode):
     description = "Linear equation of state p = c^2 (rho - rho0)"
     Params = EosParams
     eos = "linear"
-
-
-EosKind = Literal["tait", "linear"]

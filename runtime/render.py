@@ -15,12 +15,12 @@ from __future__ import annotations
 
 import math
 from pathlib import Path
-from typing import Any, Callable, Iterator
+from typing import Callable, Iterator
 
 import numpy as np
 
 from nodes.schemas import POINTCLOUD_SCHEMA_NAME, SCENEUPDATE_SCHEMA_NAME
-from runtime.replay import Log, PointCloud, Record, ReplayError, Spheres
+from runtime.replay import Log, PointCloud, ReplayError, Spheres
 
 __all__ = ["VIEWS", "render_frames", "write_video", "plot_metrics", "MATCH_POINTS_TOPIC"]
 

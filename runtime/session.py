@@ -107,10 +107,6 @@ def profile_table(prep: Prepared, result: RunResult) -> str:
     return "\n".join(lines)
 
 
-def dump_json(obj: Any) -> str:
-    return json.dumps(obj, indent=2)
-
-
 def graph_from_mcap(path: str | Path) -> GraphFile:
     """The resolved graph a run stored in its log (metadata record ``sphgraph``, key ``graph``),
     with the stored ``seed`` and ``end_time`` of that run applied, so that running it again

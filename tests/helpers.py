@@ -1,7 +1,6 @@
 """Small builders shared by the physics tests (real nodes, no scheduler)."""
 import torch
 
-
 from nodes.boundary import BoxTank
 from nodes.emitters import FluidBox
 from nodes.neighbours import NeighbourSearch
