@@ -79,12 +79,17 @@ def make_plan(g: ValidGraph) -> Plan:
     step = [n for n in order if n in kept and n in stateful]
     pruned = [n for n in g.nodes if n not in kept]
 
+    # what follows a next-state port would compute one step too many; a sink that produces a
+    # next state (a recorder advecting its match points) still observes the final state
     after_next: set[str] = set()
     for _, nxt in g.state.values():
-        after_next |= {nxt.node} | nx.descendants(real, nxt.node)
+        after_next |= nx.descendants(real, nxt.node)
+        if not g.nodes[nxt.node].is_sink:
+            after_next.add(nxt.node)
     needed: set[str] = set()
     for s in sinks:
-        if s in stateful and s not in after_next:
-            needed |= {s} | nx.ancestors(real, s)
+        ancestors = nx.ancestors(real, s)
+        if s in stateful and s not in after_next and not ancestors & after_next:
+            needed |= {s} | ancestors
     observe = [n for n in step if n in needed and n not in after_next]
     return Plan(graph=g, once=once, step=step, observe=observe, pruned=pruned, sinks=sinks)

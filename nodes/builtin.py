@@ -1,5 +1,8 @@
 """The node types sphgraph ships; registered through the entry point group ``sphgraph.nodes``."""
 from nodes.boundary import BoxTank
+from nodes.control.matcher import Blender, Matcher
+from nodes.control.placement import MatchPointPlacement
+from nodes.control.recorder import KeyframeRecorder
 from nodes.density import DensitySummation
 from nodes.emitters import FluidBox, Merge, Sphere
 from nodes.eos import LinearEos, TaitEos
@@ -18,4 +21,5 @@ NODE_TYPES = [
     TaitEos, LinearEos, PressureForce, LaplacianViscosity, ArtificialViscosity, Gravity,
     CflTimeStep, WcsphSolver, SymplecticEuler, ParticleOutput, DamFront,
     PcisphSolver,
+    MatchPointPlacement, KeyframeRecorder, Matcher, Blender,
 ]

@@ -8,7 +8,8 @@ A node never opens files itself: it asks the run context for a channel or a tabl
     table = ctx.output.table("front.csv", ["time", "x_front"])
     table.append([t, x])
 
-Without ``--out`` the runtime hands out outputs that discard everything.
+Without ``--out`` the runtime hands out outputs that discard everything. Nodes that read a
+previous run's log (the matcher reads the preview's keyframes) call ``ctx.read_topic``.
 """
 from __future__ import annotations
 
@@ -42,3 +43,13 @@ class RunContext(Protocol):
 
     def generator(self, node_id: str) -> Any:
         """A torch.Generator seeded from the run seed and the node id."""
+
+    def read_topic(self, path: str, topic: str) -> tuple[list[tuple[float, Any]], str | None]:
+        """The decoded JSON messages ``(log time [s], message)`` of ``topic`` in the MCAP file
+        at ``path``, up to its last complete chunk, and a one-line note saying what was
+        recovered when the file is damaged (None when it is complete). Raises ValueError with a
+        one-line message when the file is missing or not MCAP."""
+
+    def warn(self, node_id: str, message: str) -> None:
+        """Tell the user something they should know (printed on stderr and kept in
+        ``ctx.warnings``): a documented choice the node made, e.g. using a truncated preview."""

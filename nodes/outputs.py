@@ -1,7 +1,10 @@
 """Particle output: the fluid as ``foxglove.PointCloud`` on ``/particles`` (float32 x, y, z,
-speed) at ``fps`` frames per simulated second, so a run opens in Foxglove."""
+speed, and with ``velocity: true`` vx, vy, vz, and the persistent particle id) at ``fps`` frames
+per simulated second, so a run opens in Foxglove and can be compared with another run offline
+(``sphgraph compare`` samples velocities at match points from these frames)."""
 from __future__ import annotations
 
+import torch
 from pydantic import Field
 
 from graph import Node, NodeParams, Port
@@ -13,6 +16,7 @@ from nodes.types import PARTICLES, Particles
 class ParticleOutputParams(NodeParams):
     fps: float = Field(30.0, gt=0, le=10_000, description="frames per simulated second")
     topic: str = Field("/particles", pattern=r"^/", description="MCAP topic")
+    velocity: bool = Field(True, description="also log vx, vy, vz [m/s] and the particle id")
 
 
 class ParticleOutput(Node):
@@ -35,7 +39,11 @@ class ParticleOutput(Node):
         if not self.clock.due(particles.time):
             return {}
         x = particles.x.detach().float().cpu()
-        speed = particles.v.detach().float().norm(dim=-1).cpu()
-        self.channel.write(particles.time, pointcloud_message(
-            particles.time, {"x": x[:, 0], "y": x[:, 1], "z": x[:, 2], "speed": speed}))
+        v = particles.v.detach().float().cpu()
+        fields = {"x": x[:, 0], "y": x[:, 1], "z": x[:, 2], "speed": v.norm(dim=-1)}
+        if self.params.velocity:
+            # ids are exact in float32 below 2^24 (16.7 million particles)
+            fields.update(vx=v[:, 0], vy=v[:, 1], vz=v[:, 2],
+                          id=particles.ids.detach().cpu().to(torch.float32))
+        self.channel.write(particles.time, pointcloud_message(particles.time, fields))
         return {}

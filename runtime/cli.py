@@ -1,4 +1,5 @@
-"""The ``sphgraph`` command line: run, validate, plan, schema, nodes, replay.
+"""The ``sphgraph`` command line: run, validate, plan, schema, nodes, replay; demo, compare
+and bench live in runtime.demo, runtime.compare and runtime.bench.cli.
 
 Exit codes: 0 success; 2 bad input (graph file, parameter, device, MCAP file); 3 numerical
 blow-up (the outputs keep every good step); 130 interrupted.
@@ -220,12 +221,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("type", nargs="?", help="show one type only")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_nodes)
+    # commands that live in their own modules (each defines add_parser(sub))
+    import importlib
+    for module in ("runtime.demo", "runtime.compare", "runtime.bench.cli"):
+        importlib.import_module(module).add_parser(sub)
     return ap
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     from nodes.errors import NodeError, NumericalError
     from runtime.devices import DeviceError
+    from runtime.errors import CommandError
+    from runtime.mcap_read import McapReadError
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)
@@ -233,7 +240,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         for line in e.lines():
             _err(line)
         return EXIT_BAD_INPUT
-    except (NodeError, DeviceError) as e:
+    except (NodeError, DeviceError, CommandError, McapReadError) as e:
         _err(str(e))
         return EXIT_BAD_INPUT
     except NumericalError as e:

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import hashlib
 import math
+import sys
 from dataclasses import dataclass, field
 
 import torch
@@ -18,7 +19,20 @@ class Context:
     end_time: float
     next_stop: float = math.inf
     step: int = 0
+    warnings: list[str] = field(default_factory=list)
     _generators: dict[str, torch.Generator] = field(default_factory=dict)
+
+    def read_topic(self, path: str, topic: str):
+        """See ``nodes.io.RunContext.read_topic``: recovers what a damaged file still holds."""
+        from runtime.mcap_read import recover_messages
+        rec = recover_messages(path, topic)
+        messages = [(t, msg) for _, t, msg in rec]
+        return messages, (rec.report.describe() if rec.report.damaged else None)
+
+    def warn(self, node_id: str, message: str) -> None:
+        line = f"node '{node_id}': {message}"
+        self.warnings.append(line)
+        print(f"warning: {line}", file=sys.stderr)
 
     def generator(self, node_id: str) -> torch.Generator:
         """A CPU generator seeded from (run seed, node id): adding a node elsewhere in the graph

@@ -1,0 +1,11 @@
+"""Match-point control (SPEC section 3): a cheap preview records keyframes, the expensive
+high-resolution run is steered to keep the preview's look.
+
+    points.py      match points and the placement strategies
+    placement.py   node control.match_points (runs once)
+    sampling.py    the samples D1, D2 and the sparsity test (eqs 10-13)
+    keyframes.py   the /keyframes record and the track the HR run reads back
+    recorder.py    node control.record (the preview's sink)
+    correction.py  the minimum-norm correction, iterated over overlapping points
+    matcher.py     nodes control.match (standard) and control.blend (blended matching)
+"""

@@ -1,0 +1,142 @@
+"""Keyframes: what the preview records on MCAP topic ``/keyframes`` and the HR run reads back.
+
+One message (schema ``sphgraph.control.Keyframe``, JSON) per recorded LR step::
+
+    {"time": t, "step": n, "count": K,
+     "x": [[x, y, z], ...], "radius": [...], "weight": [...],
+     "d1": [[...], ...], "d2": [[...], ...], "sparse": [false, ...], "sigma_factor": 0.5, "advect": false}
+
+A :class:`KeyframeTrack` holds a whole file's keyframes as tensors, for the matcher and blender.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+
+from nodes.control.points import MatchPoints
+from nodes.control.sampling import Samples
+
+KEYFRAME_TOPIC = "/keyframes"
+KEYFRAME_SCHEMA_NAME = "sphgraph.control.Keyframe"
+MATCH_POINTS_TOPIC = "/match_points"
+
+_VEC3_LIST = {"type": "array", "items": {"type": "array", "items": {"type": "number"},
+                                         "minItems": 3, "maxItems": 3}}
+_NUM_LIST = {"type": "array", "items": {"type": "number"}}
+
+KEYFRAME_SCHEMA = {
+    "$schema": "https://json-schema.org/draft/2020-12/schema",
+    "title": KEYFRAME_SCHEMA_NAME,
+    "description": "Match-point samples of one low-resolution step (SPEC section 3)",
+    "type": "object",
+    "properties": {
+        "time": {"type": "number", "description": "simulated time [s]"},
+        "step": {"type": "integer", "description": "LR step index"},
+        "count": {"type": "integer", "description": "number of match points K"},
+        "x": {**_VEC3_LIST, "description": "match point centres [m]"},
+        "radius": {**_NUM_LIST, "description": "support radii R [m]"},
+        "weight": {**_NUM_LIST, "description": "gains m in [0, 1]"},
+        "sigma_factor": {"type": "number", "description": "sigma = sigma_factor * R"},
+        "advect": {"type": "boolean", "description": "the points move with D1"},
+        "d1": {**_VEC3_LIST, "description": "velocity samples D1 [m/s] (eq 10)"},
+        "d2": {**_VEC3_LIST, "description": "angular samples D2 [m^2/s] (eq 11)"},
+        "sparse": {"type": "array", "items": {"type": "boolean"},
+                   "description": "sparse samples (eq 13), ignored when matching"},
+    },
+    "required": ["time", "step", "count", "x", "radius", "weight", "d1", "d2", "sparse"],
+}
+
+
+def keyframe_message(time: float, step: int, points: MatchPoints, s: Samples) -> dict:
+    return {"time": time, "step": step, "count": points.k, "x": points.x.tolist(),
+            "radius": points.radius.tolist(), "weight": points.weight.tolist(),
+            "sigma_factor": points.sigma_factor, "d1": s.d1.tolist(), "d2": s.d2.tolist(),
+            "sparse": s.sparse.tolist(), "advect": points.advect}
+
+
+@dataclass(frozen=True)
+class KeyframeTrack:
+    """Every keyframe of a preview: times (T,), x/d1/d2 (T, K, 3) float64, sparse (T, K)."""
+
+    times: torch.Tensor
+    x: torch.Tensor
+    d1: torch.Tensor
+    d2: torch.Tensor
+    sparse: torch.Tensor
+    radius: torch.Tensor     # (K,) float32
+    weight: torch.Tensor     # (K,) float32
+    sigma_factor: float
+    advect: bool = False
+
+    @property
+    def k(self) -> int:
+        return int(self.radius.shape[0])
+
+    @property
+    def start(self) -> float:
+        return float(self.times[0])
+
+    @property
+    def end(self) -> float:
+        return float(self.times[-1])
+
+    def tol(self, t: float) -> float:
+        return 1e-9 * max(1.0, abs(t))
+
+    def index_at(self, t: float) -> int | None:
+        """The keyframe recorded at time t (within rounding), or None."""
+        i = int(torch.searchsorted(self.times, torch.tensor([t - self.tol(t)],
+                                                            dtype=torch.float64)))
+        if i < len(self.times) and abs(float(self.times[i]) - t) <= self.tol(t):
+            return i
+        return None
+
+    def next_time(self, t: float) -> float:
+        """The first keyframe time after t (inf after the last)."""
+        i = int(torch.searchsorted(self.times, torch.tensor([t + self.tol(t)],
+                                                            dtype=torch.float64), right=True))
+        return float(self.times[i]) if i < len(self.times) else math.inf
+
+    def bracket(self, t: float) -> int:
+        """k with t_{k-1} < t <= t_k (0 when t <= t_0); len(times) when t is past the end."""
+        return int(torch.searchsorted(self.times, torch.tensor([t - self.tol(t)],
+                                                               dtype=torch.float64)))
+
+    def points_at(self, i: int, device) -> MatchPoints:
+        return MatchPoints(self.x[i].to(device, torch.float32), self.radius.to(device),
+                           self.weight.to(device), self.sigma_factor)
+
+
+def track_from_messages(messages: list[tuple[float, dict]]) -> KeyframeTrack:
+    """Build a track from decoded ``/keyframes`` messages (ValueError naming the first bad one)."""
+    if not messages:
+        raise ValueError("no keyframes (topic /keyframes is empty or missing)")
+    first = messages[0][1]
+    k = int(first.get("count", -1))
+    radius, weight = first.get("radius"), first.get("weight")
+    times, xs, d1s, d2s, sparse = [], [], [], [], []
+    for n, (_, m) in enumerate(messages):
+        try:
+            if int(m["count"]) != k or m["radius"] != radius or m["weight"] != weight:
+                raise ValueError("its match points differ from those of the first keyframe")
+            times.append(float(m["time"]))
+            xs.append(m["x"] if k else [])
+            d1s.append(m["d1"] if k else [])
+            d2s.append(m["d2"] if k else [])
+            sparse.append(m["sparse"] if k else [])
+        except (KeyError, TypeError, ValueError) as e:
+            raise ValueError(f"keyframe {n}: malformed ({e})") from None
+    t = torch.tensor(times, dtype=torch.float64)
+    if len(t) > 1 and not bool((t[1:] > t[:-1]).all()):
+        raise ValueError("keyframe times are not increasing")
+
+    def vec(rows):
+        return torch.tensor(rows, dtype=torch.float64).reshape(len(times), k, 3)
+    return KeyframeTrack(times=t, x=vec(xs), d1=vec(d1s), d2=vec(d2s),
+                         sparse=torch.tensor(sparse, dtype=torch.bool).reshape(len(times), k),
+                         radius=torch.tensor(radius, dtype=torch.float32).reshape(k),
+                         weight=torch.tensor(weight, dtype=torch.float32).reshape(k),
+                         sigma_factor=float(first.get("sigma_factor", 0.5)),
+                         advect=bool(first.get("advect", False)))

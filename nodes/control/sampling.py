@@ -1,0 +1,97 @@
+"""Match-point samples (SPEC section 3; thesis eqs 10-13).
+
+Over the particles within R_i of match point i, with the Gaussian weight
+G_i(x) = exp(-|x - x_i|^2 / sigma_i^2) (sigma_i = R_i / 2 by default; the thesis writes
+exp(-r |x_i - x|^2), i.e. r = 1 / sigma^2):
+
+    D1_i = sum G_i(x) v(x) / sum G_i(x)                        (eq 10, velocity)
+    D2_i = sum G_i(x) cross(v(x), x - x_i) / sum G_i(x)       (eq 11, angular sample)
+
+A sample is sparse (eq 13), and ignored when matching, if max G_i < c1 or
+max G_i / sum G_i > c2 (defaults c1 = 1e-5, c2 = 0.4): too few particles, or one dominates.
+
+The (match point, particle) pairs come from the exact cell-list search of ``nodes.search``
+(particles binned once, match points as queries): O(N + K m) for K points with m particles each.
+Sums are accumulated in float64.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from nodes.control.points import MatchPoints
+from nodes.pairs import gather, sum_to
+from nodes.search import radius_pairs
+
+C1_DEFAULT, C2_DEFAULT = 1e-5, 0.4
+
+
+@dataclass(frozen=True)
+class PointPairs:
+    """The particles p within R_k of match point k: ``r = x_p - x_k`` and ``g = G_k(x_p)``."""
+
+    k: torch.Tensor      # (P,) int64 match point index
+    p: torch.Tensor      # (P,) int64 particle index
+    r: torch.Tensor      # (P, 3) float64 offsets
+    g: torch.Tensor      # (P,) float64 Gaussian weights
+    points: int          # K
+    particles: int       # N
+
+
+@dataclass(frozen=True)
+class Samples:
+    d1: torch.Tensor     # (K, 3) float64 [m/s]
+    d2: torch.Tensor     # (K, 3) float64 [m^2/s]
+    sum_g: torch.Tensor  # (K,) float64
+    max_g: torch.Tensor  # (K,) float64
+    count: torch.Tensor  # (K,) int64 particles within R
+    sparse: torch.Tensor  # (K,) bool
+
+
+def point_pairs(centres: torch.Tensor, radius: torch.Tensor, sigma: torch.Tensor,
+                x: torch.Tensor) -> PointPairs:
+    """Pairs (k, p) with |x_p - centres_k| < radius_k, with their offsets and Gaussian weights."""
+    k_count, n = int(centres.shape[0]), int(x.shape[0])
+    if k_count == 0 or n == 0:
+        e = torch.zeros(0, dtype=torch.int64, device=x.device)
+        z = torch.zeros(0, dtype=torch.float64, device=x.device)
+        return PointPairs(e, e.clone(), z.reshape(0, 3).expand(0, 3), z, k_count, n)
+    k, p = radius_pairs(centres.to(x.dtype), x, float(radius.max()))
+    r = gather(x, p).double() - gather(centres, k).double()
+    d2 = (r * r).sum(-1)
+    inside = d2 < gather(radius, k).double() ** 2
+    k, p, r, d2 = k[inside], p[inside], r[inside], d2[inside]
+    g = torch.exp(-d2 / gather(sigma, k).double() ** 2)
+    return PointPairs(k, p, r, g, k_count, n)
+
+
+def moments(pp: PointPairs, v: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """(sum G v, sum G cross(v, r)) per match point, (K, 3) each, of the velocities v (N, 3)."""
+    gv = gather(v, pp.p).double()
+    g = pp.g.unsqueeze(-1)
+    return (sum_to(pp.k, g * gv, pp.points),
+            sum_to(pp.k, g * torch.linalg.cross(gv, pp.r), pp.points))
+
+
+def sample(pp: PointPairs, v: torch.Tensor, c1: float = C1_DEFAULT,
+           c2: float = C2_DEFAULT) -> Samples:
+    """D1, D2 and the sparsity flags of every match point (eqs 10-13). A match point with no
+    particle in range is sparse with D1 = D2 = 0."""
+    kk = pp.points
+    sum_g = sum_to(pp.k, pp.g, kk)
+    max_g = torch.zeros(kk, dtype=torch.float64, device=v.device)
+    if pp.k.numel():
+        max_g = max_g.scatter_reduce(0, pp.k, pp.g, reduce="amax", include_self=True)
+    count = torch.bincount(pp.k, minlength=kk) if kk else torch.zeros(0, dtype=torch.int64)
+    m1, m2 = moments(pp, v)
+    denom = sum_g.clamp_min(1e-300).unsqueeze(-1)
+    sparse = (max_g < c1) | (max_g > c2 * sum_g)
+    return Samples(d1=m1 / denom, d2=m2 / denom, sum_g=sum_g, max_g=max_g, count=count,
+                   sparse=sparse)
+
+
+def sample_points(points: MatchPoints, x: torch.Tensor, v: torch.Tensor,
+                  c1: float = C1_DEFAULT, c2: float = C2_DEFAULT) -> Samples:
+    """Samples of ``points`` in the particle cloud (x, v)."""
+    return sample(point_pairs(points.x, points.radius, points.sigma, x), v, c1, c2)

@@ -1,0 +1,1 @@
+"""``sphgraph bench``: accuracy, throughput, scaling and neighbour-search benchmarks."""
