@@ -71,8 +71,11 @@ def make_plan(g: ValidGraph) -> Plan:
 
     real = dependency_graph(g, through_state=False)
     stateful = nx.descendants(real, STATE_NODE)
+    # file order, except that a sink runs as soon as its inputs exist: an output reading the
+    # state writes it before the step's other nodes run, so a blow-up in the step keeps it
+    sink_ids = set(sinks)
     order = list(nx.lexicographical_topological_sort(
-        real, key=lambda n: g.order_index.get(n, -1)))
+        real, key=lambda n: (0 if n in sink_ids else 1, g.order_index.get(n, -1))))
     order = [n for n in order if n != STATE_NODE]
 
     once = [n for n in order if n in kept and n not in stateful]

@@ -28,6 +28,17 @@ def clamp_to_box(x: torch.Tensor, v: torch.Tensor, lo: torch.Tensor, hi: torch.T
     return x, v
 
 
+_HINT = ("a shorter step (cfl, fixed_dt, max_dt; for a viscous fluid the solver's nu) or a "
+         "less violent scene may hold it")
+
+
+def _where(p: Particles, mask: torch.Tensor) -> str:
+    """'particle id K at (x, y, z)' for the first particle of ``mask`` (at the step's start)."""
+    k = int(mask.nonzero()[0])
+    pos = ", ".join(f"{c:.4g}" for c in p.x[k].tolist())
+    return f"particle id {int(p.ids[k])} at ({pos})"
+
+
 class IntegratorParams(NodeParams):
     max_speed: float = Field(50.0, gt=0, description="a faster particle is a blow-up [m/s]")
     wall_margin: float = Field(0.01, ge=0, lt=0.5, description="particles are kept this "
@@ -52,14 +63,21 @@ class SymplecticEuler(Node):
             hi = torch.tensor(boundary.hi, dtype=x.dtype, device=x.device) - m
             x, v = clamp_to_box(x, v, lo, hi)
         if p.n:
-            vmax2, xmax = torch.stack([(v * v).sum(-1).max(), x.abs().max()]).tolist()
+            speed2 = (v * v).sum(-1)
+            vmax2, xmax = torch.stack([speed2.max(), x.abs().max()]).tolist()
             if not (math.isfinite(vmax2) and math.isfinite(xmax)):
+                bad = ~(torch.isfinite(x).all(-1) & torch.isfinite(v).all(-1))
                 raise NumericalError(self.id, p.step + 1, p.time + dt.dt,
-                                     "NaN or Inf in positions or velocities")
+                                     f"NaN or Inf in positions or velocities of "
+                                     f"{int(bad.sum())} particle(s), first {_where(p, bad)}; "
+                                     f"{_HINT}")
             if vmax2 > self.params.max_speed ** 2:
+                fast = speed2 > self.params.max_speed ** 2
                 raise NumericalError(self.id, p.step + 1, p.time + dt.dt,
                                      f"speed {math.sqrt(vmax2):.3g} m/s exceeds max_speed "
-                                     f"{self.params.max_speed:g} m/s (runaway velocity)")
+                                     f"{self.params.max_speed:g} m/s (runaway velocity) for "
+                                     f"{int(fast.sum())} particle(s), first {_where(p, fast)} "
+                                     f"(dt = {dt.dt:.3g} s, {dt.limit} limit); {_HINT}")
         out = p.advanced(x, v, dt.dt)
         if dt.target is not None:
             out = replace(out, time=dt.target)  # land exactly, without rounding drift

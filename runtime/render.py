@@ -9,6 +9,10 @@ the imageio-ffmpeg package ships.  Plots: one PNG per metric topic (``/metrics/f
 Martin & Moyce reference, ``/control/residuals``, ``/solver/stats``, any other), each numeric
 key against simulated time.
 
+The drawing pieces are shared with ``runtime.compare.side_by_side`` (a grid of panels, one
+camera and colour scale for all): :class:`Scene` (camera, limits, colour scale, spacing),
+:func:`new_figure`, :func:`setup_axes`, :func:`draw_particles`, :func:`draw_spheres`.
+
 matplotlib is used through its object API with the Agg canvas: no window, no global state.
 """
 from __future__ import annotations
@@ -22,7 +26,8 @@ import numpy as np
 from nodes.schemas import POINTCLOUD_SCHEMA_NAME, SCENEUPDATE_SCHEMA_NAME
 from runtime.replay import Log, PointCloud, ReplayError, Spheres
 
-__all__ = ["VIEWS", "render_frames", "write_video", "plot_metrics", "MATCH_POINTS_TOPIC"]
+__all__ = ["VIEWS", "render_frames", "write_video", "plot_metrics", "MATCH_POINTS_TOPIC",
+           "Scene", "new_figure", "setup_axes", "draw_particles", "draw_spheres", "DPI"]
 
 MATCH_POINTS_TOPIC = "/match_points"
 WIDTH, HEIGHT, DPI = 960, 720, 100   # multiples of 16: what video encoders want
@@ -65,26 +70,17 @@ def _frames(log: Log, topic: str, every: int) -> Iterator[tuple[PointCloud, Sphe
             k += 1
 
 
-class _Scene:
-    """What stays fixed over a log: camera, limits, colour scale, marker size."""
+class Scene:
+    """What stays fixed over a set of frames: the camera (a named view), the frame limits (the
+    box ``lo3``..``hi3`` projected, with 5% margin), the speed colour scale ``0..vmax`` and the
+    particle spacing that sets the marker size.  :meth:`of_log` derives them from a log;
+    ``runtime.compare.side_by_side`` builds one from the tank, shared by every panel."""
 
-    def __init__(self, log: Log, topic: str, view: str, every: int):
+    def __init__(self, view: str, lo3, hi3, vmax: float, spacing: float | None = None,
+                 n_frames: int = 0):
         self.right, self.up, self.toward = _camera(view)
-        lo3, hi3 = np.full(3, np.inf), np.full(3, -np.inf)
-        vmax, n_frames, spacing = 0.0, 0, None
-        for pc, _ in _frames(log, topic, every):
-            p = np.asarray(pc.positions, dtype=np.float64)
-            if len(p):
-                lo3, hi3 = np.minimum(lo3, p.min(0)), np.maximum(hi3, p.max(0))
-                if spacing is None:
-                    ext = np.maximum(p.max(0) - p.min(0), 1e-9)
-                    spacing = float(np.prod(ext[ext > 1e-6]) / len(p)) ** (1.0 / max(1, (ext > 1e-6).sum()))
-                if pc.speed is not None:
-                    vmax = max(vmax, float(np.percentile(np.asarray(pc.speed), 99.5)))
-            n_frames += 1
-        if n_frames == 0:
-            raise ReplayError(f"{log.path}: no frame to render on {topic}")
-        if not np.all(np.isfinite(lo3)):
+        lo3, hi3 = np.asarray(lo3, dtype=np.float64), np.asarray(hi3, dtype=np.float64)
+        if not (np.all(np.isfinite(lo3)) and np.all(np.isfinite(hi3))):
             lo3, hi3 = np.zeros(3), np.ones(3)
         self.lo3, self.hi3 = lo3, hi3
         self.n_frames = n_frames
@@ -98,54 +94,124 @@ class _Scene:
         self.corners = corners
         self.spacing = spacing or 0.01 * max(hi3 - lo3)
 
+    @classmethod
+    def of_log(cls, log: Log, topic: str, view: str, every: int) -> "Scene":
+        """Limits: the particles' bounding box over the rendered frames; colour scale: the
+        largest 99.5th percentile of the speed; spacing: from the first frame's extent."""
+        _camera(view)  # an unknown view fails before the log is read
+        lo3, hi3 = np.full(3, np.inf), np.full(3, -np.inf)
+        vmax, n_frames, spacing = 0.0, 0, None
+        for pc, _ in _frames(log, topic, every):
+            p = np.asarray(pc.positions, dtype=np.float64)
+            if len(p):
+                lo3, hi3 = np.minimum(lo3, p.min(0)), np.maximum(hi3, p.max(0))
+                if spacing is None:
+                    spacing = extent_spacing(p)
+                if pc.speed is not None:
+                    vmax = max(vmax, speed_scale(pc.speed))
+            n_frames += 1
+        if n_frames == 0:
+            raise ReplayError(f"{log.path}: no frame to render on {topic}")
+        return cls(view, lo3, hi3, vmax, spacing, n_frames)
+
+    @property
+    def aspect(self) -> float:
+        """Height / width of the projected frame limits."""
+        return (self.vlim[1] - self.vlim[0]) / max(self.ulim[1] - self.ulim[0], 1e-12)
+
     def project(self, p: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         return p @ self.right, p @ self.up, p @ self.toward
 
 
-def _figure():
+_Scene = Scene  # the earlier private name
+
+
+def extent_spacing(p: np.ndarray) -> float:
+    """A particle spacing guess: (volume of the bounding box / N)^(1/d) over its d non-flat axes."""
+    ext = np.maximum(p.max(0) - p.min(0), 1e-9)
+    flat = ext > 1e-6
+    return float(np.prod(ext[flat]) / len(p)) ** (1.0 / max(1, flat.sum()))
+
+
+def speed_scale(speed) -> float:
+    """The top of the speed colour scale of one frame: its 99.5th percentile."""
+    s = np.asarray(speed, dtype=np.float64)
+    return float(np.percentile(s, 99.5)) if len(s) else 0.0
+
+
+def new_figure(width_px: int = WIDTH, height_px: int = HEIGHT):
+    """A matplotlib Figure on an Agg canvas (no window, no global state)."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
-    fig = Figure(figsize=(WIDTH / DPI, HEIGHT / DPI), dpi=DPI)
+    fig = Figure(figsize=(width_px / DPI, height_px / DPI), dpi=DPI)
     FigureCanvasAgg(fig)
     return fig
 
 
-def _draw(scene: _Scene, pc: PointCloud, spheres: Spheres | None, title: str):
-    from matplotlib.patches import Circle
+def _figure():
+    return new_figure()
 
-    fig = _figure()
-    ax = fig.add_axes((0.05, 0.05, 0.78, 0.88))
-    cax = fig.add_axes((0.86, 0.15, 0.025, 0.7))
+
+def setup_axes(ax, scene: Scene) -> None:
+    """Fixed limits, equal aspect, no ticks, and the box of the scene as a grey wire frame."""
     ax.set_xlim(*scene.ulim)
     ax.set_ylim(*scene.vlim)
     ax.set_aspect("equal", adjustable="box")
     ax.set_xticks([])
     ax.set_yticks([])
-    # the bounding box of the whole run, as a wire frame
     c = scene.corners
     for i in range(8):
         for j in range(i + 1, 8):
             if np.count_nonzero(c[i] != c[j]) == 1:
                 seg = c[[i, j]]
                 ax.plot(seg @ scene.right, seg @ scene.up, color="0.8", lw=0.8, zorder=0)
-    p = np.asarray(pc.positions, dtype=np.float64)
-    speed = np.asarray(pc.speed, dtype=np.float64) if pc.speed is not None else np.zeros(len(p))
+
+
+def draw_particles(ax, scene: Scene, positions, speed=None, spacing: float | None = None,
+                   cmap: str = "viridis"):
+    """Particles as discs coloured by speed on the scene's fixed scale, far ones first; the
+    disc diameter is 0.7 ``spacing`` (default: the scene's) on screen.  Returns the mappable
+    (for a colour bar)."""
+    p = np.asarray(positions, dtype=np.float64).reshape(-1, 3)
+    speed = np.asarray(speed, dtype=np.float64) if speed is not None else np.zeros(len(p))
     u, v, depth = scene.project(p)
     order = np.argsort(depth)  # far first
     # marker diameter = 0.7 particle spacing on screen (grains stay visible)
     bbox = ax.get_window_extent()
     px_per_unit = min(bbox.width / (scene.ulim[1] - scene.ulim[0]),
                       bbox.height / (scene.vlim[1] - scene.vlim[0]))
-    size_pt = max(0.7 * scene.spacing * px_per_unit * 72.0 / DPI, 0.5)
-    sc = ax.scatter(u[order], v[order], c=speed[order], cmap="viridis", vmin=0.0,
-                    vmax=scene.vmax, s=size_pt ** 2, linewidths=0, zorder=1)
+    size_pt = max(0.7 * (spacing or scene.spacing) * px_per_unit * 72.0 / DPI, 0.5)
+    return ax.scatter(u[order], v[order], c=speed[order], cmap=cmap, vmin=0.0,
+                      vmax=scene.vmax, s=size_pt ** 2, linewidths=0, zorder=1)
+
+
+def draw_spheres(ax, scene: Scene, centers, diameters, colors=None,
+                 default_color=(1.0, 0.3, 0.1), lw: float = 1.2, alpha: float = 1.0) -> None:
+    """Spheres (match points) as circles of their diameter (orthographic: exact outlines)."""
+    from matplotlib.patches import Circle
+
+    centers = np.asarray(centers, dtype=np.float64).reshape(-1, 3)
+    if not len(centers):
+        return
+    diameters = np.broadcast_to(np.asarray(diameters, dtype=np.float64), (len(centers),))
+    cols = (np.asarray(colors, dtype=np.float64) if colors is not None
+            else np.tile(np.asarray(default_color, dtype=np.float64), (len(centers), 1)))
+    cu, cv, _ = scene.project(centers)
+    for x, y, d, col in zip(cu, cv, diameters, cols):
+        ax.add_patch(Circle((x, y), d / 2.0, fill=False, lw=lw, zorder=2, alpha=alpha,
+                            edgecolor=tuple(np.clip(col[:3], 0, 1))))
+
+
+def _draw(scene: Scene, pc: PointCloud, spheres: Spheres | None, title: str):
+    fig = _figure()
+    ax = fig.add_axes((0.05, 0.05, 0.78, 0.88))
+    cax = fig.add_axes((0.86, 0.15, 0.025, 0.7))
+    setup_axes(ax, scene)
+    sc = draw_particles(ax, scene, pc.positions, pc.speed)
     fig.colorbar(sc, cax=cax, label="speed [m/s]")
     if spheres is not None and len(spheres):
-        cu, cv, _ = scene.project(np.asarray(spheres.centers, dtype=np.float64))
-        for x, y, d, col in zip(cu, cv, np.asarray(spheres.diameters), np.asarray(spheres.colors)):
-            ax.add_patch(Circle((x, y), d / 2.0, fill=False, lw=1.2, zorder=2,
-                                edgecolor=tuple(np.clip(col[:3], 0, 1))))
+        draw_spheres(ax, scene, spheres.centers, spheres.diameters, spheres.colors)
     ax.set_title(title)
     return fig
 
@@ -162,7 +228,7 @@ def _iter_images(log: Log, topic: str, view: str, every: int,
     log.check_topic(topic)
     if log.topics[topic]["schema"] != POINTCLOUD_SCHEMA_NAME:
         raise ReplayError(f"{topic} is not a point cloud (schema {log.topics[topic]['schema']})")
-    scene = _Scene(log, topic, view, every)
+    scene = Scene.of_log(log, topic, view, every)
     name = (log.graph or {}).get("name", log.path.stem)
     for i, (pc, spheres) in enumerate(_frames(log, topic, every)):
         fig = _draw(scene, pc, spheres, f"{name}  {topic}  t = {pc.time:.4f} s  ({len(pc)} particles)")

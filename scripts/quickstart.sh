@@ -1,11 +1,13 @@
 #!/usr/bin/env bash
-# The main job on a fresh machine: set up, then run the dam break and the splash at low
-# resolution, writing runs/dam_break/run.mcap (+ front.csv) and runs/splash/run.mcap.
+# The main job on a fresh machine: set up, then the control workflow on the splash (a low-
+# resolution preview recording match-point keyframes, and the medium-resolution run without
+# control, with standard and with blended matching, compared with the preview), then the dam
+# break against the Martin & Moyce experiment.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup.sh
-.venv/bin/sphgraph run graphs/dam_break.json --out runs/dam_break
-.venv/bin/sphgraph run graphs/splash.json --out runs/splash --until 0.5
+.venv/bin/sphgraph demo splash --out runs/demo --until 0.3
+.venv/bin/sphgraph run graphs/dam_break.json --out runs/dam_break --quiet
 .venv/bin/python - <<'PY'
 import csv
 from runtime.reference import martin_moyce_z

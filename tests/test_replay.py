@@ -249,13 +249,17 @@ def test_real_particles_match_the_foxglove_pointcloud_schema(real_run):
     for ns, m in msgs:
         assert set(m) == set(POINTCLOUD_SCHEMA["required"])
         assert m["timestamp"]["sec"] * 10**9 + m["timestamp"]["nsec"] == ns
+        names = ["x", "y", "z", "speed", "vx", "vy", "vz", "id"]
         assert m["fields"] == [{"name": n, "offset": 4 * i, "type": types["FLOAT32"]}
-                               for i, n in enumerate(["x", "y", "z", "speed"])]
-        assert m["point_stride"] == 16
+                               for i, n in enumerate(names)]
+        assert m["point_stride"] == 4 * len(names)
         raw = base64.b64decode(m["data"])
-        assert len(raw) % 16 == 0 and len(raw) // 16 > 1000
-        pos = np.frombuffer(raw, "<f4").reshape(-1, 4)
-        assert np.isfinite(pos).all() and (pos[:, 1] >= 0).all()
+        assert len(raw) % 32 == 0 and len(raw) // 32 > 1000
+        cols = np.frombuffer(raw, "<f4").reshape(-1, len(names))
+        assert np.isfinite(cols).all() and (cols[:, 1] >= 0).all()
+        # speed is the norm of the logged velocity; ids are the persistent particle ids
+        np.testing.assert_allclose(cols[:, 3], np.linalg.norm(cols[:, 4:7], axis=1), rtol=1e-6)
+        assert sorted(cols[:, 7].astype(int)) == list(range(len(cols)))
 
 
 def test_run_from_reproduces_the_particles_bit_for_bit(real_run, capsys):

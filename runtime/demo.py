@@ -1,0 +1,135 @@
+"""``sphgraph demo SCENE --out DIR``: the whole match-point workflow in one command.
+
+1. ``DIR/lr``          the low-resolution preview (``graphs/SCENE_preview.json``), recording keyframes;
+2. ``DIR/hr``          the high-resolution run without control (``graphs/SCENE.json``);
+3. ``DIR/hr_standard`` HR with standard matching (``graphs/SCENE_controlled.json``);
+4. ``DIR/hr_blended``  HR with blended matching (``graphs/SCENE_blended.json``);
+
+then ``DIR/compare.json`` (per HR run: wall time, distance to the preview, match-point velocity
+error), ``DIR/distance.png`` and ``DIR/side_by_side.png`` (LR | HR | HR standard | HR blended).
+Every run logs ``/particles`` at the same frame times, so they compare frame by frame.
+"""
+from __future__ import annotations
+
+import json
+import os
+import platform
+import time
+from pathlib import Path
+
+from runtime.errors import CommandError
+
+GRAPHS = Path(__file__).resolve().parent.parent / "graphs"
+SCENES = ("splash", "dam_break")
+RUNS = (  # (directory, graph suffix, label)
+    ("hr", "", "HR no control"),
+    ("hr_standard", "_controlled", "HR standard"),
+    ("hr_blended", "_blended", "HR blended"),
+)
+
+
+def _cpu_name() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+def run_demo(scene: str, out: str | Path, lr: str = "low", hr: str = "medium",
+             until: float | None = None, device: str = "cpu", progress: bool | None = None,
+             graphs: Path = GRAPHS, log=print) -> dict:
+    """Run the four runs and the comparison; returns what ``compare.json`` holds."""
+    from runtime.session import prepare, run_graph
+    if scene not in SCENES:
+        raise CommandError(f"demo: unknown scene {scene!r}; expected one of {', '.join(SCENES)}")
+    for name, level in (("--lr", lr), ("--hr", hr)):
+        if level not in ("low", "medium", "high"):
+            raise CommandError(f"demo: {name} must be low, medium or high, got {level!r}")
+    out = Path(out)
+    keyframes = out / "lr" / "run.mcap"
+    plan = [("lr", graphs / f"{scene}_preview.json", [f"res.level={lr}"], f"LR preview ({lr})")]
+    for d, suffix, label in RUNS:
+        sets = [f"res.level={hr}"]
+        if suffix:
+            sets.append(f"match.keyframes={keyframes}")
+        plan.append((d, graphs / f"{scene}{suffix}.json", sets, f"{label} ({hr})"))
+    preps = [(d, prepare(path, sets), label) for d, path, sets, label in plan]
+    end = until if until is not None else preps[0][1].graph.run.end_time
+    results: dict[str, dict] = {}
+    for n, (d, prep, label) in enumerate(preps, 1):
+        log(f"[{n}/{len(preps)}] {label}: {prep.source} -> {out / d}/run.mcap")
+        t0 = time.perf_counter()
+        res = run_graph(prep.graph, out=out / d, device=device, until=end, progress=progress,
+                        prepared=prep)
+        wall = time.perf_counter() - t0
+        n_particles = int(res.state["fluid"].n) if "fluid" in res.state else None
+        results[d] = {"label": label, "wall_s": wall, "steps": res.steps,
+                      "particles": n_particles, "mcap": str(out / d / "run.mcap")}
+        log(f"      {res.steps} steps, {n_particles} particles, {wall:.1f} s")
+    from runtime.compare import compare_runs, plot_distance, side_by_side
+    labelled = {label: out / d / "run.mcap" for d, _, label in RUNS}
+    cmp = compare_runs(keyframes, labelled)
+    report = {"scene": scene, "lr": lr, "hr": hr, "until": end, "device": device,
+              "machine": f"{_cpu_name()}, {os.cpu_count()} cores",
+              "date": time.strftime("%Y-%m-%d"), "lr_run": results["lr"], "runs": {},
+              "definitions": cmp.get("definitions")}
+    for d, _, label in RUNS:
+        c = cmp["runs"][label]
+        report["runs"][d] = {**results[d], "distance": c["distance"],
+                             "distance_final": c.get("distance_final"),
+                             "match_velocity_error": c["match_velocity_error"],
+                             "distance_series": c.get("distance_series")}
+    base = report["runs"]["hr"]
+    for d in ("hr_standard", "hr_blended"):
+        r = report["runs"][d]
+        r["wall_overhead"] = r["wall_s"] / base["wall_s"] - 1.0
+        r["closer_than_uncontrolled"] = (base["distance"] / r["distance"]
+                                         if r["distance"] else float("inf"))
+    (out / "compare.json").write_text(json.dumps(report, indent=2) + "\n")
+    side_by_side(keyframes, labelled, None, out / "side_by_side.png")
+    plot_distance(cmp, out / "distance.png")
+    log(format_report(report))
+    return report
+
+
+def format_report(r: dict) -> str:
+    lines = [f"{r['scene']}: LR {r['lr']} -> HR {r['hr']}, t = 0 .. {r['until']:g} s "
+             f"({r['machine']})",
+             f"  {'run':<12} {'particles':>9} {'steps':>7} {'wall s':>8} {'overhead':>9} "
+             f"{'distance':>9} {'closer':>7} {'|dD1| m/s':>10}"]
+    lr = r["lr_run"]
+    lines.append(f"  {'lr':<12} {lr['particles']:>9} {lr['steps']:>7} {lr['wall_s']:>8.1f}")
+    for d, x in r["runs"].items():
+        over = f"{100 * x['wall_overhead']:+.1f}%" if "wall_overhead" in x else "-"
+        closer = f"{x['closer_than_uncontrolled']:.2f}x" if "closer_than_uncontrolled" in x \
+            else "-"
+        err = x["match_velocity_error"]
+        lines.append(f"  {d:<12} {x['particles']:>9} {x['steps']:>7} {x['wall_s']:>8.1f} "
+                     f"{over:>9} {x['distance']:>9.4f} {closer:>7} "
+                     f"{'-' if err is None else format(err, '.4f'):>10}")
+    return "\n".join(lines)
+
+
+def cmd_demo(args) -> int:
+    run_demo(args.scene, args.out, lr=args.lr, hr=args.hr, until=args.until,
+             device=args.device, progress=None if not args.quiet else False)
+    print(f"wrote {args.out}/compare.json, {args.out}/side_by_side.png, "
+          f"{args.out}/distance.png")
+    return 0
+
+
+def add_parser(sub) -> None:
+    p = sub.add_parser("demo", help="LR preview, then HR without control, with standard and "
+                       "with blended matching; compare.json and pictures")
+    p.add_argument("scene", choices=SCENES)
+    p.add_argument("--out", required=True, metavar="DIR")
+    p.add_argument("--lr", default="low", help="preview resolution (default low)")
+    p.add_argument("--hr", default="medium", help="HR resolution: medium (default) or high")
+    p.add_argument("--until", type=float, metavar="SECONDS",
+                   help="simulated time (default: the preview graph's end time)")
+    p.add_argument("--device", default="cpu", help="cpu (default; fair wall times), cuda, auto")
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+    p.set_defaults(func=cmd_demo)

@@ -1,0 +1,71 @@
+"""The benchmark commands run and report sane values (never a timing assertion)."""
+import json
+import math
+
+import pytest
+
+from runtime.bench.common import dam_break_count, fit_exponent, spacing_for_particles
+from runtime.cli import main as cli_main
+
+
+def test_throughput_prints_one_json_line_with_sane_values(capsys):
+    code = cli_main(["bench", "throughput", "--particles", "1500", "--steps", "2",
+                     "--warmup", "1", "--json"])
+    assert code == 0
+    lines = capsys.readouterr().out.strip().splitlines()
+    assert len(lines) == 1
+    r = json.loads(lines[0])
+    for key in ("particles", "steps", "wall_s", "ms_per_step", "particle_steps_per_s", "cpu_s",
+                "peak_memory_bytes", "per_node_ms", "machine", "dt", "solver"):
+        assert key in r, key
+    assert 1000 <= r["particles"] <= 2000
+    assert r["steps"] == 2
+    assert r["wall_s"] > 0 and math.isfinite(r["wall_s"])
+    assert r["ms_per_step"] == pytest.approx(1e3 * r["wall_s"] / 2)
+    assert r["particle_steps_per_s"] == pytest.approx(r["particles"] * 2 / r["wall_s"])
+    assert r["sim_time"] == pytest.approx(2 * r["dt"], rel=1e-6)   # the fixed step, uncut
+    assert r["finite"] is True and r["solver"] == "solver.wcsph"
+    assert {"neighbours", "density", "solver", "integrate"} <= set(r["per_node_ms"])
+    assert r["peak_memory_bytes"] > 0
+
+
+def test_bad_options_are_one_line_and_exit_2(capsys):
+    assert cli_main(["bench", "throughput", "--particles", "0", "--steps", "2"]) == 2
+    assert cli_main(["bench", "throughput", "--solver", "nope", "--steps", "1"]) == 2
+    assert cli_main(["bench", "accuracy", "--scenes", "moon"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 3 and all(line.startswith("error: ") for line in err)
+
+
+def test_spacing_for_a_particle_count_and_the_exponent_fit():
+    for n in (1500, 7000, 59000, 500_000):
+        assert dam_break_count(spacing_for_particles(n)) == pytest.approx(n, rel=0.12)
+    assert fit_exponent([1, 2, 4, 8], [3, 6, 12, 24]) == pytest.approx(1.0)
+    assert fit_exponent([1], [1]) is None
+
+
+def test_front_error_against_the_reference_itself_is_zero():
+    from runtime.bench.accuracy import front_errors, pareto_front
+    from runtime.reference import MARTIN_MOYCE_SQUARE
+    a, g = 0.1, 9.81
+    series = [(T / math.sqrt(g / a), z * a) for T, z in MARTIN_MOYCE_SQUARE]
+    e = front_errors(series, a, g)
+    assert e["front_points"] == len(MARTIN_MOYCE_SQUARE) - 1
+    assert e["front_rms"] == pytest.approx(0.0, abs=1e-12)
+    shifted = front_errors([(t, x + 0.01) for t, x in series], a, g)   # Z + 0.1 everywhere
+    assert shifted["front_rms"] == pytest.approx(0.1) and shifted["front_bias"] == pytest.approx(0.1)
+    assert pareto_front([(1, 5), (2, 3), (3, 4), (4, 1)]) == [(1, 5), (2, 3), (4, 1)]
+
+
+def test_a_tiny_accuracy_sweep_writes_json_and_the_plot(tmp_path, capsys):
+    code = cli_main(["bench", "accuracy", "--scenes", "hydrostatic", "--solvers", "wcsph",
+                     "--hydro-spacings", "0.02", "--cfl", "0.4", "--until", "0.01",
+                     "--out", str(tmp_path)])
+    assert code == 0
+    data = json.loads((tmp_path / "accuracy.json").read_text())
+    (row,) = data["runs"]
+    assert row["status"] == "ok" and row["particles"] == 125 and row["steps"] > 0
+    for key in ("wall_s", "mean_density_error", "max_density_error", "energy_drift",
+                "pressure_error"):
+        assert math.isfinite(row[key]), key
+    assert (tmp_path / "accuracy_pareto.png").stat().st_size > 1000
