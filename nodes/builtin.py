@@ -4,6 +4,7 @@ from nodes.control.matcher import Blender, Matcher
 from nodes.control.placement import MatchPointPlacement
 from nodes.control.recorder import KeyframeRecorder
 from nodes.density import DensitySummation
+from nodes.dfsph import DfsphSolver
 from nodes.emitters import FluidBox, Merge, Sphere
 from nodes.eos import LinearEos, TaitEos
 from nodes.forces import ArtificialViscosity, Gravity, LaplacianViscosity, PressureForce
@@ -20,6 +21,6 @@ NODE_TYPES = [
     Resolution, FluidBox, Sphere, Merge, BoxTank, NeighbourSearch, DensitySummation,
     TaitEos, LinearEos, PressureForce, LaplacianViscosity, ArtificialViscosity, Gravity,
     CflTimeStep, WcsphSolver, SymplecticEuler, ParticleOutput, DamFront,
-    PcisphSolver,
+    PcisphSolver, DfsphSolver,
     MatchPointPlacement, KeyframeRecorder, Matcher, Blender,
 ]

@@ -2,27 +2,47 @@
 Akinci et al. (2012, eq. 6):
 
     rho_i = m W(0) + sum_j m W(x_i - x_j) + sum_b psi_b W(x_i - x_b)
+
+One pass over the pairs in cache-sized blocks of rows (``nodes.pairs.blocked_sum``).
 """
 from __future__ import annotations
+
+import math
 
 import torch
 
 from graph import Node, NodeParams, Port
-from nodes.kernels import poly6, poly6_zero
-from nodes.pairs import boundary_pairs, fluid_pairs, gather, sum_to
+from nodes.kernels import poly6_zero
+from nodes.pairs import blocked_sum, boundary_pairs, fluid_pairs
 from nodes.types import BOUNDARY, NEIGHBOURS, PARTICLES, SCALAR_FIELD, Boundary, Neighbours, \
     Particles
+
+
+def _poly6_body(r: torch.Tensor, h: float, c: float) -> torch.Tensor:
+    """c (h^2 - r^2)^3 for r < h, else 0, over one block of pairs (c = m 315 / (64 pi h^9):
+    m W_poly6)."""
+    d = (h * h - r * r).clamp_min(0.0)
+    return d * d * d * c
+
+
+def _wall_poly6_body(r: torch.Tensor, bj: torch.Tensor, psi: torch.Tensor, h: float,
+                     c: float) -> torch.Tensor:
+    d = (h * h - r * r).clamp_min(0.0)
+    return d * d * d * psi.index_select(0, bj) * c
 
 
 def summation_density(p: Particles, nb: Neighbours, boundary: Boundary | None,
                       x: torch.Tensor | None = None) -> torch.Tensor:
     """rho (N,) at positions ``x`` (default: the particles' own; PCISPH passes predicted ones)."""
     h = p.support
+    c = 315.0 / (64.0 * math.pi * h ** 9)
     _, r = fluid_pairs(p, nb, x)
-    rho = sum_to(nb.i, p.mass * poly6(r * r, h), p.n) + p.mass * poly6_zero(h)
+    rho = blocked_sum(nb.i, p.n, _poly6_body, (r,), (h, p.mass * c), None)
+    rho = rho + p.mass * poly6_zero(h)
     if boundary is not None and nb.bi.numel():
         _, rb = boundary_pairs(p, boundary, nb, x)
-        rho = rho + sum_to(nb.bi, gather(boundary.psi, nb.bj) * poly6(rb * rb, h), p.n)
+        rho = rho + blocked_sum(nb.bi, p.n, _wall_poly6_body, (rb, nb.bj), (boundary.psi, h, c),
+                                None)
     return rho
 
 

@@ -14,17 +14,91 @@
 """
 from __future__ import annotations
 
+import math
+
 import torch
 from pydantic import Field
 
 from graph import Node, NodeParams, Port
-from nodes.kernels import poly6, spiky_grad_scale, viscosity_laplacian
-from nodes.pairs import boundary_pairs, fluid_pairs, gather, sum_to
+from nodes.pairs import blocked_sum, boundary_pairs, fluid_pairs
 from nodes.types import BOUNDARY, NEIGHBOURS, PARTICLES, SCALAR_FIELD, VECTOR_FIELD, Boundary, \
     Neighbours, Particles
 
 Vec3 = tuple[float, float, float]
 
+
+# -- per-block arithmetic of the pair passes (nodes.pairs.blocked_sum) ----------------------------
+# Offsets come axis by axis, dxt (3, p), and vectors per particle as rows, vt (3, n).
+
+def _spiky(r: torch.Tensor, h: float) -> torch.Tensor:
+    """spiky_grad_scale written out (one expression, so that torch.compile fuses it)."""
+    q = (h - r).clamp_min(0.0)
+    return q * q * (-45.0 / (math.pi * h ** 6)) / r.clamp_min(1e-12 * h)
+
+
+def _rows(vt: torch.Tensor, i: torch.Tensor):
+    return [vt[k].index_select(0, i) for k in range(3)]
+
+
+def _dot(a, dxt: torch.Tensor) -> torch.Tensor:
+    return a[0] * dxt[0] + a[1] * dxt[1] + a[2] * dxt[2]
+
+
+def _pressure_body(dxt, r, i, j, dpi, h: float, c: float):
+    """c (dpi_i + dpi_j) gradW_spiky(dx_ij), c = -m."""
+    coef = (dpi.index_select(0, i) + dpi.index_select(0, j)) * _spiky(r, h) * c
+    return dxt * coef
+
+
+def _pressure_wall_body(dxt, r, bi, bj, dpi, psi, h: float):
+    """-psi_b dpi_i gradW_spiky(dx_ib) (Akinci's wall term)."""
+    coef = dpi.index_select(0, bi) * psi.index_select(0, bj) * _spiky(r, h)
+    return dxt * (-coef)
+
+
+def _pressure_wall_adami_body(dxt, r, bi, bj, dpi, psi, pb, h: float, inv_rho0_sq: float):
+    """-psi_b (dpi_i + p_b / rho0^2) gradW_spiky(dx_ib)."""
+    dp = dpi.index_select(0, bi) + pb.index_select(0, bj) * inv_rho0_sq
+    coef = dp * psi.index_select(0, bj) * _spiky(r, h)
+    return dxt * (-coef)
+
+
+def _wall_pressure_body(dxt, r, bi, pressure, rho, at, h: float, c: float):
+    """(p_f W_bf - rho_f (a_f . dx_fb) W_bf, W_bf) per fluid-wall pair: numerator and weight of
+    Adami's extrapolation (W: poly6, c = 315 / (64 pi h^9))."""
+    d = (h * h - r * r).clamp_min(0.0)
+    w = d * d * d * c
+    head = _dot(_rows(at, bi), dxt) * rho.index_select(0, bi)
+    return torch.stack([(pressure.index_select(0, bi) - head) * w, w])
+
+
+def _artificial_body(dxt, r, i, j, vt, rho, h: float, c: float):
+    """c / rho_j (v_ij . x_ij) / (r^2 + 0.01 h^2) gradW_spiky, c = 10 nu m."""
+    vi, vj = _rows(vt, i), _rows(vt, j)
+    vdotx = (vi[0] - vj[0]) * dxt[0] + (vi[1] - vj[1]) * dxt[1] + (vi[2] - vj[2]) * dxt[2]
+    coef = vdotx * _spiky(r, h) / (rho.index_select(0, j) * (r * r + 0.01 * h * h)) * c
+    return dxt * coef
+
+
+def _artificial_wall_body(dxt, r, bi, bj, vt, psi, h: float, c: float):
+    vdotx = _dot(_rows(vt, bi), dxt)
+    coef = psi.index_select(0, bj) * vdotx / (r * r + 0.01 * h * h) * _spiky(r, h) * c
+    return dxt * coef
+
+
+def _laplacian_body(r, i, j, vt, rho, h: float, c: float):
+    """m / rho_j lap W_visc(r) (v_j - v_i), c = m 45 / (pi h^6)."""
+    w = (h - r).clamp_min(0.0) * c / rho.index_select(0, j)
+    vi, vj = _rows(vt, i), _rows(vt, j)
+    return torch.stack([(vj[k] - vi[k]) * w for k in range(3)])
+
+
+def _axes(t: torch.Tensor) -> torch.Tensor:
+    """(P, 3) offsets as (3, P) rows (a view for pair_geometry's storage)."""
+    return t.t()
+
+
+# -- the public functions -------------------------------------------------------------------------
 
 def wall_pressure(p: Particles, nb: Neighbours, boundary: Boundary, pressure: torch.Tensor,
                   rho: torch.Tensor, accel: torch.Tensor) -> torch.Tensor:
@@ -32,11 +106,10 @@ def wall_pressure(p: Particles, nb: Neighbours, boundary: Boundary, pressure: to
     2012, eq. 27): p_b = (sum_f p_f W_bf + sum_f rho_f (a_f . (x_b - x_f)) W_bf) / sum_f W_bf,
     with a_f the fluid's non-pressure acceleration (gravity, for a fluid at rest)."""
     m = boundary.x.shape[0]
-    w = poly6(nb.br * nb.br, p.support)
-    head = (gather(accel, nb.bi) * (-nb.bdx)).sum(-1) * gather(rho, nb.bi)
-    num = sum_to(nb.bj, (gather(pressure, nb.bi) + head) * w, m)
-    den = sum_to(nb.bj, w, m)
-    return (num / den.clamp_min(1e-30)).clamp_min(0.0)
+    nd = blocked_sum(nb.bj, m, _wall_pressure_body, (_axes(nb.bdx), nb.br, nb.bi),
+                     (pressure, rho, accel.t().contiguous(), p.support,
+                      315.0 / (64.0 * math.pi * p.support ** 9)), 2)
+    return (nd[:, 0] / nd[:, 1].clamp_min(1e-30)).clamp_min(0.0)
 
 
 def pressure_acceleration(p: Particles, nb: Neighbours, boundary: Boundary | None,
@@ -46,24 +119,26 @@ def pressure_acceleration(p: Particles, nb: Neighbours, boundary: Boundary | Non
     h = p.support
     dpi = pressure / (rho * rho)
     dx, r = fluid_pairs(p, nb, x)
-    coef = -p.mass * (gather(dpi, nb.i) + gather(dpi, nb.j)) * spiky_grad_scale(r, h)
-    a = sum_to(nb.i, dx * coef.unsqueeze(-1), p.n)
+    a = blocked_sum(nb.i, p.n, _pressure_body, (_axes(dx), r, nb.i, nb.j), (dpi, h, -p.mass), 3)
     if boundary is not None and nb.bi.numel():
         dxb, rb = boundary_pairs(p, boundary, nb, x)
-        dpb = gather(dpi, nb.bi)
+        pair_args = (_axes(dxb), rb, nb.bi, nb.bj)
         if accel is not None:
             pb = wall_pressure(p, nb, boundary, pressure, rho, accel)
-            dpb = dpb + gather(pb, nb.bj) / (p.rest_density * p.rest_density)
-        cb = -gather(boundary.psi, nb.bj) * dpb * spiky_grad_scale(rb, h)
-        a = a + sum_to(nb.bi, dxb * cb.unsqueeze(-1), p.n)
+            a = a + blocked_sum(nb.bi, p.n, _pressure_wall_adami_body, pair_args,
+                                (dpi, boundary.psi, pb, h,
+                                 1.0 / (p.rest_density * p.rest_density)), 3)
+        else:
+            a = a + blocked_sum(nb.bi, p.n, _pressure_wall_body, pair_args,
+                                (dpi, boundary.psi, h), 3)
     return a
 
 
 def laplacian_viscosity(p: Particles, nb: Neighbours, rho: torch.Tensor, mu: float) -> torch.Tensor:
     _, r = fluid_pairs(p, nb)
-    w = p.mass / gather(rho, nb.j) * viscosity_laplacian(r, p.support)
-    dv = gather(p.v, nb.j) - gather(p.v, nb.i)
-    a = sum_to(nb.i, w.unsqueeze(-1) * dv, p.n)
+    c = p.mass * 45.0 / (math.pi * p.support ** 6)
+    a = blocked_sum(nb.i, p.n, _laplacian_body, (r, nb.i, nb.j),
+                    (p.v.t().contiguous(), rho, p.support, c), 3)
     return a * (mu / rho).unsqueeze(-1)
 
 
@@ -71,15 +146,13 @@ def artificial_viscosity(p: Particles, nb: Neighbours, boundary: Boundary | None
                          rho: torch.Tensor, nu: float, nu_boundary: float) -> torch.Tensor:
     h = p.support
     dx, r = fluid_pairs(p, nb)
-    vdotx = ((gather(p.v, nb.i) - gather(p.v, nb.j)) * dx).sum(-1)
-    coef = (10.0 * nu * p.mass) / gather(rho, nb.j) * vdotx / (r * r + 0.01 * h * h)
-    a = sum_to(nb.i, dx * (coef * spiky_grad_scale(r, h)).unsqueeze(-1), p.n)
+    vt = p.v.t().contiguous()
+    a = blocked_sum(nb.i, p.n, _artificial_body, (_axes(dx), r, nb.i, nb.j),
+                    (vt, rho, h, 10.0 * nu * p.mass), 3)
     if boundary is not None and nu_boundary > 0 and nb.bi.numel():
         dxb, rb = boundary_pairs(p, boundary, nb)
-        vdotxb = (gather(p.v, nb.bi) * dxb).sum(-1)
-        cb = (10.0 * nu_boundary / p.rest_density) * gather(boundary.psi, nb.bj) * vdotxb / (
-            rb * rb + 0.01 * h * h)
-        a = a + sum_to(nb.bi, dxb * (cb * spiky_grad_scale(rb, h)).unsqueeze(-1), p.n)
+        a = a + blocked_sum(nb.bi, p.n, _artificial_wall_body, (_axes(dxb), rb, nb.bi, nb.bj),
+                            (vt, boundary.psi, h, 10.0 * nu_boundary / p.rest_density), 3)
     return a
 
 

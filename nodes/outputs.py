@@ -40,10 +40,16 @@ class ParticleOutput(Node):
             return {}
         x = particles.x.detach().float().cpu()
         v = particles.v.detach().float().cpu()
+        ids = particles.ids.detach().cpu()
+        if ids.numel() > 1 and not bool((ids[1:] > ids[:-1]).all()):
+            # particles reordered in memory (e.g. by cell): frames are always written in id
+            # order, so that a point's index in a frame is its id's rank, run after run
+            order = torch.argsort(ids)
+            x, v, ids = x[order], v[order], ids[order]
         fields = {"x": x[:, 0], "y": x[:, 1], "z": x[:, 2], "speed": v.norm(dim=-1)}
         if self.params.velocity:
             # ids are exact in float32 below 2^24 (16.7 million particles)
             fields.update(vx=v[:, 0], vy=v[:, 1], vz=v[:, 2],
-                          id=particles.ids.detach().cpu().to(torch.float32))
+                          id=ids.to(torch.float32))
         self.channel.write(particles.time, pointcloud_message(particles.time, fields))
         return {}

@@ -68,12 +68,17 @@ class Boundary:
 
 @dataclass(frozen=True)
 class Neighbours:
-    """Exact fixed-radius neighbour pairs, sorted by the receiving particle ``i``.
+    """Fixed-radius neighbour pairs, sorted by the receiving particle ``i``.
 
     Fluid-fluid pairs exclude i == j and hold both (i, j) and (j, i). Fluid-boundary pairs map
-    fluid ``i`` to boundary ``j``. ``radius`` is the search radius (the kernel support).
-    The pair geometry at the positions searched is computed once per step, here, and shared by
-    every sum over neighbours: ``dx = x_i - x_j``, ``r = |dx|`` (and ``bdx``, ``br`` to walls).
+    fluid ``i`` to boundary ``j``. ``radius`` is the kernel support h: every pair closer than h
+    is present. With a Verlet skin the list may also hold pairs up to ``cutoff`` (>= radius;
+    h <= r < cutoff), which add exact zeros to any kernel sum since every kernel vanishes for
+    r >= h; a consumer that needs the pairs within h alone selects ``r < radius``.
+    The pair geometry at the current positions is computed once per step (also when a Verlet
+    list is reused) and shared by every sum over neighbours: ``dx = x_i - x_j``, ``r = |dx|``
+    (and ``bdx``, ``br`` to walls). The neighbour node stores ``dx`` axis by axis: a (P, 3) view
+    of a contiguous (3, P) tensor (``dx.t()`` is contiguous; nodes.pairs.pair_geometry).
     """
 
     i: torch.Tensor          # (P,) int64
@@ -85,6 +90,7 @@ class Neighbours:
     r: torch.Tensor          # (P,) float32
     bdx: torch.Tensor        # (Q, 3) float32
     br: torch.Tensor         # (Q,) float32
+    cutoff: float | None = None   # radius the list was searched with (None: ``radius``)
 
     @property
     def pairs(self) -> int:

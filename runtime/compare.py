@@ -113,6 +113,9 @@ DEFINITIONS = {
     "distance": "mean over common frame times of sum_g |phi_LR - phi_HR| / sum_g phi_LR, "
                 "phi(g) = sum_p s^3 K_sigma(g - x_p) (s: the run's spacing; K_sigma: a "
                 "normalised Gaussian of standard deviation sigma) on a common grid over the tank",
+    "distance_growth": "mean over common frame times of distance_t - distance_0: what the "
+                       "motion adds to the distance of the two discretisations of the initial "
+                       "fluid (distance_initial), which no control can change",
     "match_velocity_error": "mean over common frame times of the mean over match points not "
                             "sparse in either run of |D1_HR - D1_LR| [m/s] (D1: eq 10 velocity "
                             "sample; LR from the keyframe at that time, else sampled from the "
@@ -601,6 +604,11 @@ def _compare_one(ref: _Reference, path) -> dict[str, Any]:
         "particles": len(first.x), "frames": n_frames, "common_frames": len(times),
         "distance": _mean(dist), "distance_max": max(good) if good else None,
         "distance_final": _finite(dist[-1]),
+        # the part of the distance the run's motion adds to the first common frame's, which is
+        # the two discretisations of the same initial fluid and no control can change
+        "distance_initial": _finite(dist[0]),
+        "distance_growth": (_mean([d - dist[0] for d in dist])
+                            if math.isfinite(dist[0]) else None),
         "distance_series": _series(times, dist),
         "match_velocity_error": _mean(verr) if ref.matcher is not None and has_velocity else None,
         "match_velocity_error_series": _series(vtimes, verr),

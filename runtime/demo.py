@@ -80,6 +80,8 @@ def run_demo(scene: str, out: str | Path, lr: str = "low", hr: str = "medium",
         c = cmp["runs"][label]
         report["runs"][d] = {**results[d], "distance": c["distance"],
                              "distance_final": c.get("distance_final"),
+                             "distance_initial": c.get("distance_initial"),
+                             "distance_growth": c.get("distance_growth"),
                              "match_velocity_error": c["match_velocity_error"],
                              "distance_series": c.get("distance_series")}
     base = report["runs"]["hr"]
@@ -88,6 +90,9 @@ def run_demo(scene: str, out: str | Path, lr: str = "low", hr: str = "medium",
         r["wall_overhead"] = r["wall_s"] / base["wall_s"] - 1.0
         r["closer_than_uncontrolled"] = (base["distance"] / r["distance"]
                                          if r["distance"] else float("inf"))
+        g, g0 = r.get("distance_growth"), base.get("distance_growth")
+        r["growth_closer_than_uncontrolled"] = (g0 / g if g and g0 is not None and g > 0
+                                                else None)
     (out / "compare.json").write_text(json.dumps(report, indent=2) + "\n")
     side_by_side(keyframes, labelled, None, out / "side_by_side.png")
     plot_distance(cmp, out / "distance.png")
@@ -99,16 +104,19 @@ def format_report(r: dict) -> str:
     lines = [f"{r['scene']}: LR {r['lr']} -> HR {r['hr']}, t = 0 .. {r['until']:g} s "
              f"({r['machine']})",
              f"  {'run':<12} {'particles':>9} {'steps':>7} {'wall s':>8} {'overhead':>9} "
-             f"{'distance':>9} {'closer':>7} {'|dD1| m/s':>10}"]
+             f"{'distance':>9} {'closer':>7} {'growth':>8} {'closer':>7} {'|dD1| m/s':>10}"]
     lr = r["lr_run"]
     lines.append(f"  {'lr':<12} {lr['particles']:>9} {lr['steps']:>7} {lr['wall_s']:>8.1f}")
     for d, x in r["runs"].items():
         over = f"{100 * x['wall_overhead']:+.1f}%" if "wall_overhead" in x else "-"
         closer = f"{x['closer_than_uncontrolled']:.2f}x" if "closer_than_uncontrolled" in x \
             else "-"
-        err = x["match_velocity_error"]
+        err, g = x["match_velocity_error"], x.get("distance_growth")
+        gc = x.get("growth_closer_than_uncontrolled")
         lines.append(f"  {d:<12} {x['particles']:>9} {x['steps']:>7} {x['wall_s']:>8.1f} "
                      f"{over:>9} {x['distance']:>9.4f} {closer:>7} "
+                     f"{'-' if g is None else format(g, '.4f'):>8} "
+                     f"{'-' if gc is None else format(gc, '.2f') + 'x':>7} "
                      f"{'-' if err is None else format(err, '.4f'):>10}")
     return "\n".join(lines)
 

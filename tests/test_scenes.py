@@ -20,25 +20,25 @@ def final(result):
 
 
 def test_hydrostatic_tank_settles_to_rho_g_depth(graphs_dir):
+    from runtime.bench.accuracy import Recorder
     prep = prepare(graphs_dir / "hydrostatic.json")
+    # WCSPH's pressure carries acoustic noise: average it per particle over the last 0.3 s
+    rec = Recorder(prep, average_from=0.9)
     res = run_graph(None, prepared=prep, until=1.2, progress=False)
     p = final(res)
-    boundary = prep.plan.graph.nodes["tank"].run(_ctx(), p)["boundary"]
-    rho = summation_density(p, neighbours(p, boundary), boundary)
-    solver = prep.plan.graph.nodes["solver"].params
-    pressure = tait_pressure(rho, p.rest_density, solver.sound_speed, solver.gamma)
+    x, pressure = rec.averaged()
     s = p.spacing
     surface = float(p.x[:, 1].max()) + 0.5 * s
     # the column comes to rest and keeps its height to within one particle layer
     assert float(p.v.norm(dim=-1).mean()) < 0.03
     assert 0.1 - s < surface < 0.1 + 0.5 * s
     # below the free surface (two supports): p grows linearly with depth, p = rho0 g (H - y).
-    # With h = 2 spacings the SPH pressure gradient of a settled (disordered) column is about
-    # 15 % weak, so the pressure that holds the column up is about 15 % high: the tolerance says
-    # so (docs: README "Method"); it is a property of the discretisation, not of the solver.
-    y = p.x[:, 1].double()
+    # With h = 2 spacings the SPH pressure gradient of a settled (disordered) column is weak,
+    # so the pressure that holds the column up reads high: the tolerance says so (README
+    # "Method"); it is a property of the discretisation, not of the solver.
+    y = x[:, 1]
     sel = y < surface - 2 * p.support
-    yy, pp = y[sel], pressure[sel].double()
+    yy, pp = y[sel], pressure[sel]
     slope = float(((yy - yy.mean()) * (pp - pp.mean())).sum() / ((yy - yy.mean()) ** 2).sum())
     assert slope == pytest.approx(-p.rest_density * G, rel=0.25)
     bottom = float(pp.mean()) - slope * float(yy.mean())        # the fitted line at y = 0

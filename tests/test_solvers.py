@@ -16,11 +16,15 @@ G = 9.81
 SWAPPED = {  # swapped graph -> (its WCSPH twin, solver type)
     "dam_break_pcisph.json": ("dam_break.json", "solver.pcisph"),
     "splash_pcisph.json": ("splash.json", "solver.pcisph"),
+    "dam_break_dfsph.json": ("dam_break.json", "solver.dfsph"),
 }
-INCOMPRESSIBLE = ["solver.pcisph"]  # solver.dfsph once it passes these tests (nodes/dfsph.py)
+INCOMPRESSIBLE = ["solver.pcisph", "solver.dfsph"]
 # the hydrostatic run takes the incompressible solver's larger step (its own parameter, the only
 # change) so that it settles in a hundred-odd steps
 HYDROSTATIC_PARAMS = {"max_dt": 5e-3}
+# relative tolerance on the settled pressure's slope and bottom value against rho0 g (H - y):
+# measured: DFSPH 2.8 % / 1.7 %, PCISPH 2.9 % / 2.5 % (the 0.25 predates both)
+PRESSURE_TOLERANCE = {"solver.pcisph": 0.25, "solver.dfsph": 0.05}
 
 
 def swapped_graph(path, solver_type, params=None):
@@ -67,9 +71,10 @@ def test_hydrostatic_tank_with_incompressible_solver(graphs_dir, tmp_path, solve
     sel = y < surface - 2 * p.support
     yy, pp = y[sel], pressure[sel].double()
     slope = float(((yy - yy.mean()) * (pp - pp.mean())).sum() / ((yy - yy.mean()) ** 2).sum())
-    assert slope == pytest.approx(-p.rest_density * G, rel=0.25)
+    tol = PRESSURE_TOLERANCE[solver_type]
+    assert slope == pytest.approx(-p.rest_density * G, rel=tol)
     bottom = float(pp.mean()) - slope * float(yy.mean())
-    assert bottom == pytest.approx(p.rest_density * G * surface, rel=0.25)
+    assert bottom == pytest.approx(p.rest_density * G * surface, rel=tol)
 
 
 def _one_step(solver_type, **params):

@@ -19,9 +19,9 @@ multipliers solve the 6x6 system B_k y_k = b_k, B_k = sum_p G_kp^2 [[I, [r]x], [
 r r^T]] (the second block is the weighted second-moment (inertia) tensor of the offsets), and
 the D1 part alone reduces to dv_p = Delta1 G_p sum G / sum G^2. Overlapping points couple
 through shared particles: the multipliers of all points solve A y = b with A symmetric positive
-(semi-)definite, by conjugate gradients preconditioned with the blocks B_k^-1. Without overlap
-the first iteration is exact; with overlap it iterates until both residuals are under the
-tolerance or ``max_iterations`` is reached.
+(semi-)definite, by conjugate gradients preconditioned with the blocks B_k^-1 (regularised:
+see :func:`block_inverses`). Without overlap the first iteration is exact; with overlap it
+iterates until both residuals are under the tolerance or ``max_iterations`` is reached.
 """
 from __future__ import annotations
 
@@ -50,19 +50,38 @@ def _skew(w: torch.Tensor) -> torch.Tensor:
                         torch.stack([-w[:, 1], w[:, 0], z], -1)], -2)
 
 
-def block_inverses(pp: PointPairs) -> torch.Tensor:
-    """Pseudo-inverses of the per-point 6x6 blocks B_k (K, 6, 6)."""
+RTOL = 0.05  # rotations a neighbourhood resists less than RTOL * W0 R^2 are left free
+
+
+def block_inverses(pp: PointPairs, radius: torch.Tensor) -> torch.Tensor:
+    """Regularised inverses of the per-point 6x6 blocks B_k = [[W0 I, C], [C^T, J]] (K, 6, 6).
+
+    By the Schur complement: the translation (the D1 constraint) is always fitted exactly;
+    the rotation is fitted through S = J - C^T C / W0, the weighted inertia tensor about the
+    neighbourhood's centroid, in the directions where S exceeds RTOL * W0 R^2 (a full sphere
+    has about W0 R^2 / 4). A neighbourhood with all its particles on one side, or nearly
+    collinear, then gets no rotation it cannot carry: fitting D2 exactly there would kick a
+    few edge particles by metres per second."""
     kk = pp.points
     g2 = pp.g * pp.g
-    w0 = sum_to(pp.k, g2, kk)
+    w0 = sum_to(pp.k, g2, kk).clamp_min(1e-300)
     w1 = sum_to(pp.k, g2.unsqueeze(-1) * pp.r, kk)
     m = sum_to(pp.k, g2.view(-1, 1, 1) * pp.r.unsqueeze(-1) * pp.r.unsqueeze(-2), kk)
     eye = torch.eye(3, dtype=torch.float64, device=pp.g.device).expand(kk, 3, 3)
     inertia = m.diagonal(dim1=-2, dim2=-1).sum(-1).view(-1, 1, 1) * eye - m
-    s = _skew(w1)
-    b = torch.cat([torch.cat([w0.view(-1, 1, 1) * eye, s], -1),
-                   torch.cat([-s, inertia], -1)], -2)
-    return torch.linalg.pinv(b, hermitian=True, rtol=1e-10)
+    c = _skew(w1)                                           # upper-right block, C^T = -C
+    a_inv = (1.0 / w0).view(-1, 1, 1) * eye
+    schur = inertia + torch.bmm(c, c) / w0.view(-1, 1, 1)   # J - C^T A^-1 C
+    floor = (RTOL * w0 * radius.double() ** 2).view(-1, 1)
+    evals, evecs = torch.linalg.eigh(schur)
+    keep = evals > floor
+    s_inv = torch.einsum("kij,kj,klj->kil", evecs,
+                         torch.where(keep, 1.0 / evals.clamp_min(1e-300), 0.0), evecs)
+    ac = torch.bmm(a_inv, c)                                # A^-1 C
+    top_right = -torch.bmm(ac, s_inv)
+    top_left = a_inv + torch.bmm(torch.bmm(ac, s_inv), ac.transpose(1, 2))
+    return torch.cat([torch.cat([top_left, top_right], -1),
+                      torch.cat([top_right.transpose(1, 2), s_inv], -1)], -2)
 
 
 def spread(pp: PointPairs, y: torch.Tensor) -> torch.Tensor:
@@ -93,7 +112,7 @@ def min_norm_correction(pp: PointPairs, sum_g: torch.Tensor, delta1: torch.Tenso
     b = act * s * torch.cat([delta1, delta2], -1)
     scale = torch.cat([s.expand(kk, 3), s * radius.double().unsqueeze(-1).expand(kk, 3)], -1)
     scale = scale.clamp_min(1e-300)
-    pinv = block_inverses(pp)
+    pinv = block_inverses(pp, radius)
 
     def apply(y):
         return act * constraints(pp, spread(pp, act * y))
@@ -109,10 +128,11 @@ def min_norm_correction(pp: PointPairs, sum_g: torch.Tensor, delta1: torch.Tenso
     res = b.clone()
     z = precondition(res)
     d = z.clone()
-    rz = float((res * z).sum())
+    rz = rz0 = float((res * z).sum())
     r1, r2 = residuals(res)
     it = 0
-    while it < max_iterations and max(r1, r2) > tolerance and rz > 0.0:
+    # stop at the tolerance, or when nothing the regularised blocks can fit is left
+    while it < max_iterations and max(r1, r2) > tolerance and rz > 1e-24 * rz0:
         ad = apply(d)
         dad = float((d * ad).sum())
         if not dad > 0.0:

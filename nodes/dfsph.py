@@ -1,0 +1,267 @@
+"""Divergence-free SPH (Bender & Koschier 2015, "Divergence-Free Smoothed Particle
+Hydrodynamics", SCA; 2017, "Divergence-Free SPH for Incompressible and Viscous Fluids", IEEE TVCG
+23(3), Algorithms 1-3): two velocity solvers per step that share one per-particle factor alpha_i.
+
+Pressure as a velocity correction (2017, eqs. 9 and 12). With kappa_i = p_i / rho_i, the
+pressure force of nodes/forces.py changes the velocities by
+
+    v_i <- v_i + dt a_p(p = kappa rho),
+    a_p_i = - sum_j m (kappa_i/rho_i + kappa_j/rho_j) grad'W_ij
+            - sum_b psi_b kappa_i/rho_i grad'W_ib   (+ the Adami wall pressure)
+
+and the density by the continuity equation (the exact time derivative of the summation density)
+
+    Drho_i/Dt = sum_j m (v_i - v_j) . gradW_ij + sum_b psi_b v_i . gradW_ib.
+
+gradW is the density kernel's gradient (poly6), grad'W the pressure force's (spiky). Keeping only
+particle i's own kappa, a change kappa_i changes rho_i by -dt^2 kappa_i / alpha_i with
+
+    alpha_i = rho_i / ( sum_k m grad'W_ik . sum_k m gradW_ik + sum_j m^2 grad'W_ij . gradW_ij )
+                                                              (2017, eq. 11, the mixed-kernel form)
+
+where k runs over fluid neighbours and wall samples (psi_b for m: the walls receive no velocity,
+so they appear in the first product only). The denominator is floored at 1e-3 of the prototype
+particle's (a full lattice neighbourhood, as PCISPH's delta): an almost isolated particle would
+otherwise get an unbounded alpha.
+
+The two solvers (the paper's Algorithms 2 and 3), each a projected Jacobi iteration on kappa:
+
+    divergence-free:  r = dt Drho/Dt(v),             kappa_v <- max(kappa_v + omega alpha r/dt^2, 0)
+                      v = v_n + dt a_p(kappa_v rho),  until mean max(r, 0) / rho0 < eta_v
+    constant-density: r = rho + dt Drho/Dt(v*) - rho0, kappa <- max(kappa + omega alpha r/dt^2, 0)
+                      v* = v_div + dt a_np + dt a_p(kappa rho), until mean max(r, 0)/rho0 < eta
+
+Two departures from the paper's update kappa_i = max(r_i, 0) alpha_i / dt^2, both measured
+(docs/solvers.md): (1) the relaxation omega (default 0.5, the value IISPH relaxes its Jacobi
+iteration with, Ihmsen et al. 2014): for this kernel pair at h = 2 d the iteration matrix alpha A
+has eigenvalues up to about 3.2 (lattice and settled column alike), so omega = 1 diverges for the
+stiffest modes and omega must stay under 2 / 3.2; (2) the clamp acts on the accumulated kappa (no
+tension at the free surface) instead of on each increment, so that an overshoot is taken back by
+the next iteration (PCISPH clamps its accumulated pressure the same way). With omega = 1 and
+increments clamped (the paper's form) the hydrostatic column never came to rest.
+
+Time stepping. The node runs at the start of a step, after the neighbour search and density at
+the new positions, which is where the paper's divergence solve (end of its step, after the
+positions update and the new alpha) falls: here it is the first stage, and its velocity is the
+one the step continues with. The integrator then applies v* and x + dt v*, so accel =
+(v* - v_n) / dt. dt is this step's (the CFL condition with the force limit, no acoustic limit,
+shortened to land on ctx.next_stop); the divergence solve does not depend on it (kappa_v scales as
+1/dt and is applied over dt).
+
+Walls as in WCSPH and PCISPH: Akinci psi samples in the density, the continuity equation, alpha
+and the pressure force, plus the Adami wall pressure extrapolated from the fluid with the
+non-pressure acceleration (``accel=a_np``) in the constant-density solver; the divergence solver's
+wall pressure is the extrapolated kappa alone (an impulse has no hydrostatic head).
+
+Logged on /solver/stats: the constant-density solver's iterations and the mean / max of
+max(r_i, 0) / rho0 it ends with (its own convergence measure, the first-order prediction of the
+density at the end of the step).
+"""
+from __future__ import annotations
+
+import functools
+
+import torch
+from pydantic import Field, model_validator
+
+from graph import Node
+from nodes.forces import pressure_acceleration
+from nodes.kernels import poly6_grad_scale, spiky_grad_scale
+from nodes.pairs import gather, sum_to
+from nodes.pcisph import prototype_gradient_sums
+from nodes.solvers import SOLVER_INPUTS, SOLVER_OUTPUTS, SolverStats, total
+from nodes.timestep import TimeStepParams, choose_dt
+from nodes.types import Boundary, Neighbours, Particles
+
+ALPHA_FLOOR = 1e-3   # denominator floor of alpha, relative to the prototype particle's
+
+
+@functools.lru_cache(maxsize=16)
+def prototype_denominator(spacing: float, support: float, mass: float) -> float:
+    """The denominator of alpha for a particle with a full lattice neighbourhood:
+    m^2 sum_j grad'W_ij . gradW_ij (its gradient sums vanish)."""
+    sum_dot, dot_sum = prototype_gradient_sums(spacing, support)
+    return mass * mass * (sum_dot + dot_sum)
+
+
+def _axes(t: torch.Tensor) -> list[torch.Tensor]:
+    """The three coordinate rows of (K, 3) offsets or vectors (the neighbour search stores pair
+    offsets axis by axis, nodes/pairs.py: then these are contiguous)."""
+    tt = t.t()
+    return [tt[0], tt[1], tt[2]]
+
+
+class PairGradients:
+    """The per-pair factors of one step, shared by alpha and every continuity evaluation:
+    m gradW_ij = cp_ij dx_ij (poly6) and psi_b gradW_ib = cb_ib dx_ib, the offsets by axis."""
+
+    def __init__(self, p: Particles, nb: Neighbours, boundary: Boundary | None):
+        h = p.support
+        self.p, self.nb = p, nb
+        self.dx = _axes(nb.dx)
+        self.cp = p.mass * poly6_grad_scale(nb.r, h)
+        self.walls = boundary is not None and nb.bi.numel() > 0
+        if self.walls:
+            self.psi = gather(boundary.psi, nb.bj)
+            self.bdx = _axes(nb.bdx)
+            self.cb = self.psi * poly6_grad_scale(nb.br, h)
+
+    def density_rate(self, v: torch.Tensor) -> torch.Tensor:
+        """Drho_i/Dt = sum_j m (v_i - v_j) . gradW_ij + sum_b psi_b v_i . gradW_ib."""
+        nb, n = self.nb, self.p.n
+        vt = v.t().contiguous()
+        dx = self.dx
+        vdx = sum((gather(vt[k], nb.i) - gather(vt[k], nb.j)) * dx[k] for k in range(3))
+        d = sum_to(nb.i, self.cp * vdx, n)
+        if self.walls:
+            vb = sum(gather(vt[k], nb.bi) * self.bdx[k] for k in range(3))
+            d = d + sum_to(nb.bi, self.cb * vb, n)
+        return d
+
+    def alpha(self, rho: torch.Tensor) -> torch.Tensor:
+        p, nb, n, h = self.p, self.nb, self.p.n, self.p.support
+        cs = p.mass * spiky_grad_scale(nb.r, h)           # m grad'W_ij = cs dx_ij
+        sp = [sum_to(nb.i, r * self.cp, n) for r in self.dx]
+        ss = [sum_to(nb.i, r * cs, n) for r in self.dx]
+        diag = sum_to(nb.i, self.cp * cs * nb.r * nb.r, n)  # m^2 gradW_ij . grad'W_ij
+        if self.walls:
+            cbs = self.psi * spiky_grad_scale(nb.br, h)
+            sp = [a + sum_to(nb.bi, r * self.cb, n) for a, r in zip(sp, self.bdx)]
+            ss = [a + sum_to(nb.bi, r * cbs, n) for a, r in zip(ss, self.bdx)]
+        den = sp[0] * ss[0] + sp[1] * ss[1] + sp[2] * ss[2] + diag
+        floor = ALPHA_FLOOR * prototype_denominator(p.spacing, p.support, p.mass)
+        return rho / den.clamp_min(floor)
+
+
+def dfsph_alpha(p: Particles, nb: Neighbours, boundary: Boundary | None,
+                rho: torch.Tensor) -> torch.Tensor:
+    """alpha_i of Bender & Koschier 2017, eq. 11, with the poly6 (density) and spiky (pressure)
+    gradients and the wall samples (psi_b) in the gradient sums; floored denominator."""
+    return PairGradients(p, nb, boundary).alpha(rho)
+
+
+def density_rate(p: Particles, nb: Neighbours, boundary: Boundary | None,
+                 v: torch.Tensor) -> torch.Tensor:
+    """Drho_i/Dt by the continuity equation with the density kernel's gradient (Bender & Koschier
+    2017, sec. 3; the exact time derivative of the summation density of nodes/density.py):
+    sum_j m (v_i - v_j) . gradW_ij + sum_b psi_b v_i . gradW_ib."""
+    return PairGradients(p, nb, boundary).density_rate(v)
+
+
+class DfsphParams(TimeStepParams):
+    cfl: float = Field(0.4, gt=0, le=1.0, description="CFL factor lambda in dt <= lambda d / "
+                       "max|v| (no acoustic limit)")
+    max_dt: float = Field(2e-3, gt=0, description="largest step [s]")
+    eta: float = Field(0.01, gt=0, lt=1, description="density tolerance: the constant-density "
+                       "solver stops when the MEAN over all particles of max(rho* - rho0, 0) / "
+                       "rho0 (rho* = rho + dt Drho/Dt, the paper's prediction) is under eta; the "
+                       "max is logged, not tested")
+    eta_v: float = Field(0.001, gt=0, lt=1, description="divergence tolerance: the "
+                         "divergence-free solver stops when the MEAN of dt max(Drho/Dt, 0) / rho0 "
+                         "is under eta_v (0.1 %, SPlisHSPlasH's default)")
+    omega: float = Field(0.5, gt=0, le=1.0, description="Jacobi relaxation of both solvers (the "
+                         "paper's 1 diverges for this kernel pair; keep it under 0.6)")
+    min_iterations: int = Field(2, ge=1, le=1000, description="density iterations at least")
+    max_iterations: int = Field(50, ge=1, le=1000, description="density iterations at most (the "
+                                "step goes on with the error reached, logged on /solver/stats)")
+    divergence: bool = Field(True, description="run the divergence-free solver (off: the "
+                             "constant-density solver alone)")
+    max_divergence_iterations: int = Field(50, ge=1, le=1000, description="divergence-free "
+                                           "iterations at most")
+
+    @model_validator(mode="after")
+    def _bounds(self):
+        if self.min_iterations > self.max_iterations:
+            raise ValueError("min_iterations must not exceed max_iterations")
+        return self
+
+
+def _mean_max(err: torch.Tensor, rho0: float) -> tuple[float, float]:
+    if not err.numel():
+        return 0.0, 0.0
+    mean, mx = torch.stack([err.mean(), err.max()]).tolist()
+    return mean / rho0, mx / rho0
+
+
+def solve_divergence(p: Particles, nb: Neighbours, boundary: Boundary | None, rho: torch.Tensor,
+                     grads: PairGradients, alpha: torch.Tensor, dt: float, eta_v: float,
+                     max_iterations: int, omega: float):
+    """The divergence-free solver (Bender & Koschier 2017, Alg. 2), relaxed projected
+    Jacobi: r = dt Drho/Dt(v), kappa_v <- max(kappa_v + omega alpha r / dt^2, 0),
+    v = v_n + dt a_p(kappa_v rho), until mean max(r, 0) / rho0 < eta_v.
+    Returns (v, iterations, error before, error after), errors as (mean, max) of
+    max(r, 0) / rho0."""
+    rho0 = p.rest_density
+    gain = omega * alpha / (dt * dt)
+    no_head = torch.zeros_like(p.x)          # Adami extrapolation of kappa_v, no gravity head
+    kappa_v = torch.zeros_like(rho)
+    v, k, first = p.v, 0, None
+    while True:
+        r = dt * grads.density_rate(v)
+        err = _mean_max(r.clamp_min(0.0), rho0)
+        first = err if first is None else first
+        if err[0] < eta_v or k >= max_iterations:
+            return v, k, first, err
+        kappa_v = (kappa_v + gain * r).clamp_min(0.0)
+        v = p.v + dt * pressure_acceleration(p, nb, boundary, rho, kappa_v * rho, accel=no_head)
+        k += 1
+
+
+def solve_density(p: Particles, nb: Neighbours, boundary: Boundary | None, rho: torch.Tensor,
+                  grads: PairGradients, alpha: torch.Tensor, dt: float, v_base: torch.Tensor,
+                  a_np: torch.Tensor, eta: float, min_iterations: int, max_iterations: int,
+                  omega: float):
+    """The constant-density solver (Bender & Koschier 2017, Alg. 3, eq. 12), relaxed projected
+    Jacobi: r = rho + dt Drho/Dt(v*) - rho0, kappa <- max(kappa + omega alpha r / dt^2, 0),
+    v* = v_base + dt a_p(kappa rho) (Adami wall pressure with a_np), until
+    mean max(r, 0) / rho0 < eta after at least ``min_iterations``.
+    Returns (v*, kappa, iterations, (mean, max) error)."""
+    rho0 = p.rest_density
+    gain = omega * alpha / (dt * dt)
+    kappa = torch.zeros_like(rho)
+    v, k = v_base, 0
+    while True:
+        r = rho + dt * grads.density_rate(v) - rho0
+        err = _mean_max(r.clamp_min(0.0), rho0)
+        if k >= max_iterations or (k >= min_iterations and err[0] < eta):
+            return v, kappa, k, err
+        kappa = (kappa + gain * r).clamp_min(0.0)
+        v = v_base + dt * pressure_acceleration(p, nb, boundary, rho, kappa * rho, accel=a_np)
+        k += 1
+
+
+class DfsphSolver(Node):
+    """DFSPH (Bender & Koschier 2017): divergence-free and constant-density velocity solvers
+    sharing the factor alpha_i (eq. 11), relaxed projected Jacobi on kappa = p / rho."""
+
+    type_name = "solver.dfsph"
+    description = "Divergence-free SPH: divergence and constant-density solvers with alpha_i"
+    inputs = SOLVER_INPUTS
+    outputs = SOLVER_OUTPUTS
+    Params = DfsphParams
+
+    def setup(self, ctx):
+        self.stats = SolverStats(ctx)
+        self.divergence_iterations = 0
+        self.divergence_error = (0.0, 0.0)   # mean dt max(Drho/Dt, 0) / rho0 before, after
+
+    def run(self, ctx, particles, neighbours, density, accel, boundary=None):
+        q, p, nb = self.params, particles, neighbours
+        a_np = total(accel, p.x)
+        dt = choose_dt(self.id, p, a_np, q, ctx.next_stop)
+        h = dt.dt
+        grads = PairGradients(p, nb, boundary)
+        alpha = grads.alpha(density)
+        # 1. divergence-free solver on the velocities the step starts with
+        v, kv = p.v, 0
+        if q.divergence and p.n:
+            v, kv, before, after = solve_divergence(p, nb, boundary, density, grads, alpha, h,
+                                                    q.eta_v, q.max_divergence_iterations, q.omega)
+            self.divergence_error = (before[0], after[0])
+        self.divergence_iterations = kv
+        # 2. non-pressure forces, 3. constant-density solver
+        v, kappa, k, (mean, mx) = solve_density(p, nb, boundary, density, grads, alpha, h,
+                                                v + h * a_np, a_np, q.eta, q.min_iterations,
+                                                q.max_iterations, q.omega)
+        self.stats.write(p.time, k, mean, mx, h)
+        return {"accel": (v - p.v) / h, "pressure": kappa * density, "dt": dt}
