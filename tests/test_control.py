@@ -410,8 +410,12 @@ def test_keyframes_that_end_early_are_an_error_or_released(tmp_path, capsys):
     assert "released" in capsys.readouterr().err
 
 
-def test_truncated_preview_is_used_up_to_its_last_complete_keyframe(tmp_path, capsys):
+def test_truncated_preview_is_used_up_to_its_last_complete_keyframe(tmp_path, capsys,
+                                                                     monkeypatch):
+    # small chunks, so that half the file holds complete chunks whatever the wall clock did
+    monkeypatch.setattr("runtime.mcap_output.CHUNK_SIZE", 16_384)
     path, _ = small_preview(tmp_path, IMPACT, until=0.03)
+    monkeypatch.undo()
     cut = tmp_path / "cut.mcap"
     data = path.read_bytes()
     cut.write_bytes(data[: len(data) // 2])
