@@ -36,6 +36,7 @@ from nodes.solvers import WcsphSolver, total  # noqa: E402
 from nodes.types import Neighbours  # noqa: E402
 from nodes.timestep import choose_dt  # noqa: E402
 from nodes.search import query_index, radius_pairs  # noqa: E402
+from runtime.bench.common import cpu_model  # noqa: E402
 from runtime.context import Context  # noqa: E402
 from runtime.mcap_output import NullOutput  # noqa: E402
 
@@ -231,7 +232,7 @@ def main(argv=None) -> int:
                      "particle_steps_per_s": n * args.steps / best[spec],
                      "ratio_to_first": base / best[spec], "searches": searches[spec],
                      "stages_ms": stages[spec]})
-    info = {"cpu": _cpu(), "threads": torch.get_num_threads(), "date": time.strftime("%Y-%m-%d"),
+    info = {"cpu": cpu_model(), "threads": torch.get_num_threads(), "date": time.strftime("%Y-%m-%d"),
             "load_avg_1min": os.getloadavg()[0], "steps": args.steps, "repeats": args.repeats,
             "dt": dt, "start_steps": args.start,
             "clock": "process CPU time" if args.cpu_time else "wall"}
@@ -247,16 +248,6 @@ def main(argv=None) -> int:
                   f"{r['particle_steps_per_s']:10.3g} p-steps/s  x{r['ratio_to_first']:.2f}  "
                   f"searches {r['searches']}/{args.steps}  {st}")
     return 0
-
-
-def _cpu() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return "unknown"
 
 
 if __name__ == "__main__":

@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import json
 import os
-import platform
 import time
 from pathlib import Path
 
@@ -26,16 +25,6 @@ RUNS = (  # (directory, graph suffix, label)
     ("hr_standard", "_controlled", "HR standard"),
     ("hr_blended", "_blended", "HR blended"),
 )
-
-
-def _cpu_name() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
 
 
 def run_demo(scene: str, out: str | Path, lr: str = "low", hr: str = "medium",
@@ -69,11 +58,12 @@ def run_demo(scene: str, out: str | Path, lr: str = "low", hr: str = "medium",
         results[d] = {"label": label, "wall_s": wall, "steps": res.steps,
                       "particles": n_particles, "mcap": str(out / d / "run.mcap")}
         log(f"      {res.steps} steps, {n_particles} particles, {wall:.1f} s")
+    from runtime.bench.common import cpu_model
     from runtime.compare import compare_runs, plot_distance, side_by_side
     labelled = {label: out / d / "run.mcap" for d, _, label in RUNS}
     cmp = compare_runs(keyframes, labelled)
     report = {"scene": scene, "lr": lr, "hr": hr, "until": end, "device": device,
-              "machine": f"{_cpu_name()}, {os.cpu_count()} cores",
+              "machine": f"{cpu_model()}, {os.cpu_count()} cores",
               "date": time.strftime("%Y-%m-%d"), "lr_run": results["lr"], "runs": {},
               "definitions": cmp.get("definitions")}
     for d, _, label in RUNS:
