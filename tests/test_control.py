@@ -12,7 +12,7 @@ import torch
 from graph.loader import graph_from_dict
 from nodes.control.correction import min_norm_correction
 from nodes.control.keyframes import KEYFRAME_SCHEMA, track_from_messages
-from nodes.control.matcher import blend_at, blend_goal
+from nodes.control.matcher import blend_at, blend_goal, centroid_goal
 from nodes.control.placement import MatchPointPlacement
 from nodes.control.points import grid_centres, make_points
 from nodes.control.sampling import point_pairs, sample, sample_points
@@ -236,6 +236,25 @@ def test_overlapping_points_converge_to_the_dense_least_norm_solution():
     rhs = (s0.sum_g[:, None] * torch.cat([goal1 - s0.d1, goal2 - s0.d2], -1)).reshape(-1)
     dense = (torch.linalg.pinv(rows) @ rhs).reshape(n, 3)
     assert torch.allclose(res.dv, dense, atol=1e-5 * float(dense.abs().max()))
+
+
+def test_centroid_goal_asks_no_rotation_of_a_uniform_flow_sampled_one_sided():
+    """The same uniform flow sampled in a full sphere (LR) and a half-empty one (HR, a free
+    surface through the point): D2 differs only by D1 x centroid; the centroid goal matches
+    HR's own D2, so the correction is a no-op, while the thesis's goal asks for a rotation."""
+    v0 = torch.tensor([0.4, -1.0, 0.2])
+    pts = one_point(radius=0.03)
+    full = lattice()
+    half = full[full[:, 1] < 0.0]
+    lr = sample_points(pts, full, v0.expand_as(full))
+    hr = sample_points(pts, half, v0.expand_as(half))
+    assert float((hr.d2 - lr.d2).norm()) > 1e-3                 # the samples disagree
+    goal2 = centroid_goal(lr.d1, lr.d2, lr.centroid, hr.centroid)
+    assert torch.allclose(goal2, hr.d2, atol=1e-9)
+    pp = point_pairs(pts.x, pts.radius, pts.sigma, half)
+    res = min_norm_correction(pp, hr.sum_g, lr.d1 - hr.d1, goal2 - hr.d2,
+                              torch.tensor([True]), pts.radius, 1e-7, 5)
+    assert float(res.dv.abs().max()) < 1e-6
 
 
 def test_sparse_and_zero_weight_points_are_left_alone():

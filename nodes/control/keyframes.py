@@ -40,6 +40,8 @@ KEYFRAME_SCHEMA = {
         "weight": {**_NUM_LIST, "description": "gains m in [0, 1]"},
         "sigma_factor": {"type": "number", "description": "sigma = sigma_factor * R"},
         "advect": {"type": "boolean", "description": "the points move with D1"},
+        "centroid": {**_VEC3_LIST, "description": "sum G (x - x_i) / sum G: where the sampled "
+                     "fluid sits relative to each point [m]"},
         "d1": {**_VEC3_LIST, "description": "velocity samples D1 [m/s] (eq 10)"},
         "d2": {**_VEC3_LIST, "description": "angular samples D2 [m^2/s] (eq 11)"},
         "sparse": {"type": "array", "items": {"type": "boolean"},
@@ -53,7 +55,8 @@ def keyframe_message(time: float, step: int, points: MatchPoints, s: Samples) ->
     return {"time": time, "step": step, "count": points.k, "x": points.x.tolist(),
             "radius": points.radius.tolist(), "weight": points.weight.tolist(),
             "sigma_factor": points.sigma_factor, "d1": s.d1.tolist(), "d2": s.d2.tolist(),
-            "sparse": s.sparse.tolist(), "advect": points.advect}
+            "sparse": s.sparse.tolist(), "advect": points.advect,
+            "centroid": s.centroid.tolist()}
 
 
 @dataclass(frozen=True)
@@ -69,6 +72,7 @@ class KeyframeTrack:
     weight: torch.Tensor     # (K,) float32
     sigma_factor: float
     advect: bool = False
+    centroid: torch.Tensor | None = None   # (T, K, 3), when the keyframes carry it
 
     @property
     def k(self) -> int:
@@ -116,7 +120,7 @@ def track_from_messages(messages: list[tuple[float, dict]]) -> KeyframeTrack:
     first = messages[0][1]
     k = int(first.get("count", -1))
     radius, weight = first.get("radius"), first.get("weight")
-    times, xs, d1s, d2s, sparse = [], [], [], [], []
+    times, xs, d1s, d2s, sparse, cents = [], [], [], [], [], []
     for n, (_, m) in enumerate(messages):
         try:
             if int(m["count"]) != k or m["radius"] != radius or m["weight"] != weight:
@@ -126,6 +130,7 @@ def track_from_messages(messages: list[tuple[float, dict]]) -> KeyframeTrack:
             d1s.append(m["d1"] if k else [])
             d2s.append(m["d2"] if k else [])
             sparse.append(m["sparse"] if k else [])
+            cents.append(m.get("centroid") if k else [])
         except (KeyError, TypeError, ValueError) as e:
             raise ValueError(f"keyframe {n}: malformed ({e})") from None
     t = torch.tensor(times, dtype=torch.float64)
@@ -139,4 +144,5 @@ def track_from_messages(messages: list[tuple[float, dict]]) -> KeyframeTrack:
                          radius=torch.tensor(radius, dtype=torch.float32).reshape(k),
                          weight=torch.tensor(weight, dtype=torch.float32).reshape(k),
                          sigma_factor=float(first.get("sigma_factor", 0.5)),
-                         advect=bool(first.get("advect", False)))
+                         advect=bool(first.get("advect", False)),
+                         centroid=(vec(cents) if all(c is not None for c in cents) else None))

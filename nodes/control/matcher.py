@@ -62,6 +62,10 @@ class ControlParams(NodeParams):
         "after the last keyframe (logged)")
     point_tolerance: float = Field(1e-6, ge=0, description="the graph's match points must equal "
                                    "the keyframes' within this [m]")
+    angular: Literal["centre", "centroid"] = Field(
+        "centre", description="D2 goal: the preview's D2 about the match point (the thesis), "
+        "or its D2 about the sampled fluid's centroid moved to HR's centroid (a free surface "
+        "cutting the point then asks for no rotation it does not have)")
     c1: float = Field(C1_DEFAULT, ge=0, description="HR sparsity: max G < c1 (eq 13)")
     c2: float = Field(C2_DEFAULT, gt=0, le=1, description="HR sparsity: max G / sum G > c2")
 
@@ -128,13 +132,15 @@ class _Controller(Node):
     # -- the correction -----------------------------------------------------------------------
     def correct(self, p: Particles, centres: torch.Tensor, goal1: torch.Tensor,
                 goal2: torch.Tensor, lr_sparse: torch.Tensor, keyframe: int,
-                alpha: float) -> Particles:
+                alpha: float, lr_centroid: torch.Tensor | None = None) -> Particles:
         tr, q = self.track, self.params
         dev = p.x.device
         radius, weight = tr.radius.to(dev), tr.weight.to(dev)
         pp = point_pairs(centres.to(dev, torch.float32), radius, tr.sigma_factor * radius, p.x)
         s = sample(pp, p.v, q.c1, q.c2)
         w = weight.double().unsqueeze(-1)
+        if q.angular == "centroid" and lr_centroid is not None:
+            goal2 = centroid_goal(goal1.to(dev), goal2.to(dev), lr_centroid.to(dev), s.centroid)
         delta1 = w * (goal1.to(dev) - s.d1)
         delta2 = w * (goal2.to(dev) - s.d2)
         skip = lr_sparse.to(dev) | s.sparse
@@ -162,6 +168,15 @@ class _Controller(Node):
         return self.track.k > 0 and t <= self.release_after + self.track.tol(t)
 
 
+def centroid_goal(goal1: torch.Tensor, goal2: torch.Tensor, lr_centroid: torch.Tensor,
+                  hr_centroid: torch.Tensor) -> torch.Tensor:
+    """The D2 goal about the match point for HR fluid sitting at ``hr_centroid``: D2 splits
+    into the rotation about the sampled fluid's centroid and D1 x centroid (where the fluid
+    sits); keep the preview's rotation, and take the position term from HR."""
+    return (goal2 - torch.linalg.cross(goal1, lr_centroid)
+            + torch.linalg.cross(goal1, hr_centroid))
+
+
 class Matcher(_Controller):
     type_name = "control.match"
     description = "Standard matching: corrects HR velocities at keyframe times (eqs 14-18)"
@@ -179,7 +194,8 @@ class Matcher(_Controller):
         if i is None:
             return {"particles": particles}
         tr = self.track
-        out = self.correct(particles, tr.x[i], tr.d1[i], tr.d2[i], tr.sparse[i], i, 0.0)
+        out = self.correct(particles, tr.x[i], tr.d1[i], tr.d2[i], tr.sparse[i], i, 0.0,
+                           None if tr.centroid is None else tr.centroid[i])
         return {"particles": out}
 
 
@@ -221,4 +237,7 @@ class Blender(_Controller):
         if not self.controls(t) or t > self.track.end + self.track.tol(t):
             return {"particles": particles}
         k, alpha, centres, g1, g2, sparse = blend_goal(self.track, t)
-        return {"particles": self.correct(particles, centres, g1, g2, sparse, k, alpha)}
+        tr = self.track
+        cen = None if tr.centroid is None else (
+            tr.centroid[k] if k == 0 else (1 - alpha) * tr.centroid[k] + alpha * tr.centroid[k - 1])
+        return {"particles": self.correct(particles, centres, g1, g2, sparse, k, alpha, cen)}

@@ -47,6 +47,7 @@ class Samples:
     max_g: torch.Tensor  # (K,) float64
     count: torch.Tensor  # (K,) int64 particles within R
     sparse: torch.Tensor  # (K,) bool
+    centroid: torch.Tensor  # (K, 3) float64 sum G r / sum G: where the sampled fluid sits [m]
 
 
 def point_pairs(centres: torch.Tensor, radius: torch.Tensor, sigma: torch.Tensor,
@@ -87,8 +88,9 @@ def sample(pp: PointPairs, v: torch.Tensor, c1: float = C1_DEFAULT,
     m1, m2 = moments(pp, v)
     denom = sum_g.clamp_min(1e-300).unsqueeze(-1)
     sparse = (max_g < c1) | (max_g > c2 * sum_g)
+    centroid = sum_to(pp.k, pp.g.unsqueeze(-1) * pp.r, kk) / denom
     return Samples(d1=m1 / denom, d2=m2 / denom, sum_g=sum_g, max_g=max_g, count=count,
-                   sparse=sparse)
+                   sparse=sparse, centroid=centroid)
 
 
 def sample_points(points: MatchPoints, x: torch.Tensor, v: torch.Tensor,
