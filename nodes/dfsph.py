@@ -245,10 +245,10 @@ class DfsphSolver(Node):
         self.divergence_iterations = 0
         self.divergence_error = (0.0, 0.0)   # mean dt max(Drho/Dt, 0) / rho0 before, after
 
-    def run(self, ctx, particles, neighbours, density, accel, boundary=None):
+    def run(self, ctx, particles, neighbours, density, accel, boundary=None, dt_limit=None):
         q, p, nb = self.params, particles, neighbours
         a_np = total(accel, p.x)
-        dt = choose_dt(self.id, p, a_np, q, ctx.next_stop)
+        dt = choose_dt(self.id, p, a_np, q, ctx.next_stop, limits=dt_limit)
         h = dt.dt
         grads = PairGradients(p, nb, boundary)
         alpha = grads.alpha(density)

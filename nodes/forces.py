@@ -21,8 +21,8 @@ from pydantic import Field
 
 from graph import Node, NodeParams, Port
 from nodes.pairs import blocked_sum, boundary_pairs, fluid_pairs
-from nodes.types import BOUNDARY, NEIGHBOURS, PARTICLES, SCALAR_FIELD, VECTOR_FIELD, Boundary, \
-    Neighbours, Particles
+from nodes.types import BOUNDARY, FLOAT, NEIGHBOURS, PARTICLES, SCALAR_FIELD, VECTOR_FIELD, \
+    Boundary, Neighbours, Particles
 
 Vec3 = tuple[float, float, float]
 
@@ -168,6 +168,18 @@ class PressureForce(Node):
         return {"accel": pressure_acceleration(particles, neighbours, boundary, density, pressure)}
 
 
+VISCOSITY_OUTPUTS = {
+    "accel": Port(VECTOR_FIELD),
+    "dt_limit": Port(FLOAT, "the viscous step limit 0.125 d^2 / nu [s]: wire it to the solver's "
+                     "dt_limit so that the adaptive step holds at any viscosity"),
+}
+
+
+def viscous_dt_limit(spacing: float, nu: float) -> float:
+    """Largest stable step of explicit viscosity, 0.125 d^2 / nu (Monaghan 1992, sec. 10.3)."""
+    return 0.125 * spacing * spacing / nu if nu > 0 else math.inf
+
+
 class LaplacianViscosityParams(NodeParams):
     mu: float = Field(0.05, ge=0, le=1e4, description="dynamic viscosity [Pa s]")
 
@@ -177,11 +189,13 @@ class LaplacianViscosity(Node):
     description = "Viscosity with the Laplacian of the viscosity kernel (Mueller 2003, eq. 14)"
     inputs = {"particles": Port(PARTICLES), "neighbours": Port(NEIGHBOURS),
               "density": Port(SCALAR_FIELD)}
-    outputs = {"accel": Port(VECTOR_FIELD)}
+    outputs = VISCOSITY_OUTPUTS
     Params = LaplacianViscosityParams
 
     def run(self, ctx, particles, neighbours, density):
-        return {"accel": laplacian_viscosity(particles, neighbours, density, self.params.mu)}
+        nu = self.params.mu / particles.rest_density
+        return {"accel": laplacian_viscosity(particles, neighbours, density, self.params.mu),
+                "dt_limit": viscous_dt_limit(particles.spacing, nu)}
 
 
 class ArtificialViscosityParams(NodeParams):
@@ -196,13 +210,14 @@ class ArtificialViscosity(Node):
     description = "Artificial viscosity in kinematic form (Monaghan 2005, eq. 6.9)"
     inputs = {"particles": Port(PARTICLES), "neighbours": Port(NEIGHBOURS),
               "density": Port(SCALAR_FIELD), "boundary": Port(BOUNDARY, optional=True)}
-    outputs = {"accel": Port(VECTOR_FIELD)}
+    outputs = VISCOSITY_OUTPUTS
     Params = ArtificialViscosityParams
 
     def run(self, ctx, particles, neighbours, density, boundary=None):
         q = self.params
         return {"accel": artificial_viscosity(particles, neighbours, boundary, density, q.nu,
-                                              q.boundary_nu)}
+                                              q.boundary_nu),
+                "dt_limit": viscous_dt_limit(particles.spacing, max(q.nu, q.boundary_nu))}
 
 
 class GravityParams(NodeParams):

@@ -103,11 +103,11 @@ class PcisphSolver(Node):
     def setup(self, ctx):
         self.stats = SolverStats(ctx)
 
-    def run(self, ctx, particles, neighbours, density, accel, boundary=None):
+    def run(self, ctx, particles, neighbours, density, accel, boundary=None, dt_limit=None):
         q, p, nb = self.params, particles, neighbours
         rho0 = p.rest_density
         a_np = total(accel, p.x)
-        dt = choose_dt(self.id, p, a_np, q, ctx.next_stop)
+        dt = choose_dt(self.id, p, a_np, q, ctx.next_stop, limits=dt_limit)
         delta = pcisph_delta(p, dt.dt)
         pressure = torch.zeros_like(density)
         a_p = torch.zeros_like(p.x)

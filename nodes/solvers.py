@@ -19,7 +19,8 @@ from nodes.eos import pressure_from_density
 from nodes.forces import pressure_acceleration
 from nodes.schemas import scalar_series_schema
 from nodes.timestep import TimeStepParams, choose_dt
-from nodes.types import BOUNDARY, NEIGHBOURS, PARTICLES, SCALAR_FIELD, TIME_STEP, VECTOR_FIELD
+from nodes.types import BOUNDARY, FLOAT, NEIGHBOURS, PARTICLES, SCALAR_FIELD, TIME_STEP, \
+    VECTOR_FIELD
 
 SOLVER_INPUTS = {
     "particles": Port(PARTICLES),
@@ -28,6 +29,8 @@ SOLVER_INPUTS = {
     "density": Port(SCALAR_FIELD, "summation density at the current positions"),
     "accel": Port(VECTOR_FIELD, "non-pressure accelerations (gravity, viscosity, ...)",
                   multiple=True),
+    "dt_limit": Port(FLOAT, "largest steps other nodes allow (a viscosity node's) [s]",
+                     optional=True, multiple=True),
 }
 SOLVER_OUTPUTS = {
     "accel": Port(VECTOR_FIELD, "total acceleration [m/s^2]"),
@@ -60,14 +63,14 @@ class WcsphSolver(Node):
     outputs = SOLVER_OUTPUTS
     Params = WcsphParams
 
-    def run(self, ctx, particles, neighbours, density, accel, boundary=None):
+    def run(self, ctx, particles, neighbours, density, accel, boundary=None, dt_limit=None):
         q = self.params
         p = pressure_from_density(density, particles.rest_density, q.sound_speed, q.eos, q.gamma,
                                   allow_tension=False)
         a_np = total(accel, particles.x)
         a = a_np + pressure_acceleration(particles, neighbours, boundary, density, p,
                                          accel=a_np)
-        dt = choose_dt(self.id, particles, a, q, ctx.next_stop, q.sound_speed)
+        dt = choose_dt(self.id, particles, a, q, ctx.next_stop, q.sound_speed, dt_limit)
         return {"accel": a, "pressure": p, "dt": dt}
 
 

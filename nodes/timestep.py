@@ -31,7 +31,9 @@ class TimeStepParams(NodeParams):
 
 
 def choose_dt(node_id: str, p: Particles, accel: torch.Tensor, q: TimeStepParams,
-              next_stop: float, sound_speed: float = 0.0) -> TimeStep:
+              next_stop: float, sound_speed: float = 0.0,
+              limits: list[float] | None = None) -> TimeStep:
+    """``limits``: the largest steps other nodes allow (a viscosity node's viscous limit)."""
     d = p.spacing
     if q.fixed_dt > 0:
         dt, limit = q.fixed_dt, "fixed_dt"
@@ -53,6 +55,8 @@ def choose_dt(node_id: str, p: Particles, accel: torch.Tensor, q: TimeStepParams
             cands["force"] = 0.25 * math.sqrt(d / amax)
         if q.nu > 0:
             cands["viscous"] = 0.125 * d * d / q.nu
+        if limits:
+            cands["viscous"] = min([cands.get("viscous", math.inf)] + [float(x) for x in limits])
         limit = min(cands, key=cands.get)
         dt = cands[limit]
         if dt < q.min_dt:

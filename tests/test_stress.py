@@ -151,18 +151,26 @@ def test_zero_viscosity_sloshing(graphs_dir, out):
 
 
 def test_high_viscosity_with_its_step_limit_stays_at_rest(graphs_dir, out):
-    # nu = 0.1 m^2/s (1e5 x water); the solver's nu turns on the viscous limit 0.125 d^2 / nu
-    o = run_case(graphs_dir / "hydrostatic.json",
-                 ["viscosity.nu=0.1", "solver.nu=0.1", "particles.fps=200"], 0.03, out)
+    # nu = 0.1 m^2/s (1e5 x water); the viscosity node hands the solver its viscous limit
+    # 0.125 d^2 / nu through the graph's viscosity.dt_limit -> solver.dt_limit edge
+    o = run_case(graphs_dir / "hydrostatic.json", ["viscosity.nu=0.1", "particles.fps=200"],
+                 0.03, out)
     assert o.stable, o.error
     p = o.result.state["fluid"]
     assert o.result.steps >= 0.03 / (0.125 * S * S / 0.1) - 2   # the viscous limit held the step
     assert float(p.v.norm(dim=-1).mean()) < 0.05               # a viscous column stays still
 
 
+def without_viscous_limit(graphs_dir):
+    spec = load_graph(graphs_dir / "hydrostatic.json")
+    edges = [e for e in spec.edges if e.to != "solver.dt_limit"]
+    assert len(edges) == len(spec.edges) - 1
+    return spec.model_copy(update={"edges": edges})
+
+
 def test_extreme_viscosity_without_its_step_limit_stops_at_the_first_bad_step(graphs_dir, out):
-    # nu = 10 m^2/s with no viscous limit: the explicit step is 200x too long for the viscosity
-    o = run_case(graphs_dir / "hydrostatic.json", ["viscosity.nu=10", "particles.fps=10000"],
+    # nu = 10 m^2/s with the viscous limit unwired: the explicit step is 200x too long
+    o = run_case(without_viscous_limit(graphs_dir), ["viscosity.nu=10", "particles.fps=10000"],
                  0.01, out)
     assert not o.stable
     assert o.error.node_id == "integrate" and "max_speed" in str(o.error)
