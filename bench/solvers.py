@@ -71,8 +71,8 @@ class Recorder:
         self.div_iterations: list[int] = []
         node.run = self
 
-    def __call__(self, ctx, particles, neighbours, density, accel, boundary=None):
-        out = self.inner(ctx, particles, neighbours, density, accel, boundary)
+    def __call__(self, ctx, particles, neighbours, density, accel, **optional):
+        out = self.inner(ctx, particles, neighbours, density, accel, **optional)
         mean, mx = density_errors(density, particles.rest_density)
         stats = getattr(self.node, "stats", None)
         last = stats.last if stats is not None else None

@@ -95,3 +95,11 @@ def test_frames_land_exactly_on_their_times(graphs_dir, tmp_path):
     for k, t in enumerate(times):
         assert t == pytest.approx(k / 30, abs=1e-9)
     assert math.isclose(times[-1], 0.1, abs_tol=1e-9)
+
+
+@pytest.mark.parametrize("scene", ["dam_break", "splash"])
+def test_high_resolution_has_at_least_eight_times_the_particles_of_low(graphs_dir, scene):
+    counts = {level: final(run_graph(graphs_dir / f"{scene}.json", sets=[f"res.level={level}"],
+                                     until=0.0, progress=False)).n
+              for level in ("low", "high")}
+    assert counts["high"] >= 8 * counts["low"], counts
