@@ -62,15 +62,15 @@ from __future__ import annotations
 import functools
 
 import torch
-from pydantic import Field, model_validator
+from pydantic import Field
 
 from graph import Node
 from nodes.forces import pressure_acceleration
 from nodes.kernels import poly6_grad_scale, spiky_grad_scale
 from nodes.pairs import gather, sum_to
 from nodes.pcisph import prototype_gradient_sums
-from nodes.solvers import SOLVER_INPUTS, SOLVER_OUTPUTS, SolverStats, total
-from nodes.timestep import TimeStepParams, choose_dt
+from nodes.solvers import SOLVER_INPUTS, SOLVER_OUTPUTS, IterativeSolverParams, SolverStats, total
+from nodes.timestep import choose_dt
 from nodes.types import Boundary, Neighbours, Particles
 
 ALPHA_FLOOR = 1e-3   # denominator floor of alpha, relative to the prototype particle's
@@ -148,10 +148,7 @@ def density_rate(p: Particles, nb: Neighbours, boundary: Boundary | None,
     return PairGradients(p, nb, boundary).density_rate(v)
 
 
-class DfsphParams(TimeStepParams):
-    cfl: float = Field(0.4, gt=0, le=1.0, description="CFL factor lambda in dt <= lambda d / "
-                       "max|v| (no acoustic limit)")
-    max_dt: float = Field(2e-3, gt=0, description="largest step [s]")
+class DfsphParams(IterativeSolverParams):
     eta: float = Field(0.01, gt=0, lt=1, description="density tolerance: the constant-density "
                        "solver stops when the MEAN over all particles of max(rho* - rho0, 0) / "
                        "rho0 (rho* = rho + dt Drho/Dt, the paper's prediction) is under eta; the "
@@ -162,18 +159,10 @@ class DfsphParams(TimeStepParams):
     omega: float = Field(0.5, gt=0, le=1.0, description="Jacobi relaxation of both solvers (the "
                          "paper's 1 diverges for this kernel pair; keep it under 0.6)")
     min_iterations: int = Field(2, ge=1, le=1000, description="density iterations at least")
-    max_iterations: int = Field(50, ge=1, le=1000, description="density iterations at most (the "
-                                "step goes on with the error reached, logged on /solver/stats)")
     divergence: bool = Field(True, description="run the divergence-free solver (off: the "
                              "constant-density solver alone)")
     max_divergence_iterations: int = Field(50, ge=1, le=1000, description="divergence-free "
                                            "iterations at most")
-
-    @model_validator(mode="after")
-    def _bounds(self):
-        if self.min_iterations > self.max_iterations:
-            raise ValueError("min_iterations must not exceed max_iterations")
-        return self
 
 
 def _mean_max(err: torch.Tensor, rho0: float) -> tuple[float, float]:

@@ -31,14 +31,15 @@ import functools
 import math
 
 import torch
-from pydantic import Field, model_validator
+from pydantic import Field
 
 from graph import Node
 from nodes.density import summation_density
 from nodes.forces import pressure_acceleration
 from nodes.kernels import poly6_grad_scale, spiky_grad_scale
-from nodes.solvers import SOLVER_INPUTS, SOLVER_OUTPUTS, SolverStats, density_errors, total
-from nodes.timestep import TimeStepParams, choose_dt
+from nodes.solvers import SOLVER_INPUTS, SOLVER_OUTPUTS, IterativeSolverParams, SolverStats, \
+    density_errors, total
+from nodes.timestep import choose_dt
 from nodes.types import Particles
 
 
@@ -72,22 +73,10 @@ def predicted_density(p: Particles, nb, boundary, a_np, a_p, dt: float):
     return (rho_star, *density_errors(rho_star, p.rest_density))
 
 
-class PcisphParams(TimeStepParams):
-    cfl: float = Field(0.4, gt=0, le=1.0, description="CFL factor lambda in dt <= lambda d / max|v| "
-                       "(no acoustic limit)")
-    max_dt: float = Field(2e-3, gt=0, description="largest step [s]")
+class PcisphParams(IterativeSolverParams):
     eta: float = Field(0.01, gt=0, lt=1, description="density error tolerance: the iteration "
                        "stops when the MEAN over all particles of max(rho* - rho0, 0) / rho0 is "
                        "under eta (the max is computed and logged, not tested)")
-    min_iterations: int = Field(3, ge=1, le=1000, description="iterations at least")
-    max_iterations: int = Field(50, ge=1, le=1000, description="iterations at most (the step "
-                                "goes on with the error reached, logged on /solver/stats)")
-
-    @model_validator(mode="after")
-    def _bounds(self):
-        if self.min_iterations > self.max_iterations:
-            raise ValueError("min_iterations must not exceed max_iterations")
-        return self
 
 
 class PcisphSolver(Node):

@@ -12,7 +12,7 @@ from __future__ import annotations
 from typing import Literal
 
 import torch
-from pydantic import Field
+from pydantic import Field, model_validator
 
 from graph import Node, Port
 from nodes.eos import pressure_from_density
@@ -75,6 +75,23 @@ class WcsphSolver(Node):
 
 
 # -- shared by the iterative (incompressible) solvers -------------------------------------------
+
+class IterativeSolverParams(TimeStepParams):
+    """Time step and iteration bounds of PCISPH and DFSPH (no acoustic limit on the step)."""
+
+    cfl: float = Field(0.4, gt=0, le=1.0, description="CFL factor lambda in dt <= lambda d / "
+                       "max|v| (no acoustic limit)")
+    max_dt: float = Field(2e-3, gt=0, description="largest step [s]")
+    min_iterations: int = Field(3, ge=1, le=1000, description="iterations at least")
+    max_iterations: int = Field(50, ge=1, le=1000, description="iterations at most (the step "
+                                "goes on with the error reached, logged on /solver/stats)")
+
+    @model_validator(mode="after")
+    def _bounds(self):
+        if self.min_iterations > self.max_iterations:
+            raise ValueError("min_iterations must not exceed max_iterations")
+        return self
+
 
 SOLVER_STATS_TOPIC = "/solver/stats"
 SOLVER_STATS_FIELDS = {"time": "number", "iterations": "integer", "mean_density_error": "number",

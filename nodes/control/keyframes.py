@@ -10,6 +10,8 @@ A :class:`KeyframeTrack` holds a whole file's keyframes as tensors, for the matc
 """
 from __future__ import annotations
 
+import bisect
+import functools
 import math
 from dataclasses import dataclass
 
@@ -89,24 +91,26 @@ class KeyframeTrack:
     def tol(self, t: float) -> float:
         return 1e-9 * max(1.0, abs(t))
 
+    @functools.cached_property
+    def _times(self) -> list[float]:
+        """The times as Python floats: the per-step lookups below bisect them without tensors."""
+        return self.times.tolist()
+
     def index_at(self, t: float) -> int | None:
         """The keyframe recorded at time t (within rounding), or None."""
-        i = int(torch.searchsorted(self.times, torch.tensor([t - self.tol(t)],
-                                                            dtype=torch.float64)))
-        if i < len(self.times) and abs(float(self.times[i]) - t) <= self.tol(t):
+        i = bisect.bisect_left(self._times, t - self.tol(t))
+        if i < len(self._times) and abs(self._times[i] - t) <= self.tol(t):
             return i
         return None
 
     def next_time(self, t: float) -> float:
         """The first keyframe time after t (inf after the last)."""
-        i = int(torch.searchsorted(self.times, torch.tensor([t + self.tol(t)],
-                                                            dtype=torch.float64), right=True))
-        return float(self.times[i]) if i < len(self.times) else math.inf
+        i = bisect.bisect_right(self._times, t + self.tol(t))
+        return self._times[i] if i < len(self._times) else math.inf
 
     def bracket(self, t: float) -> int:
         """k with t_{k-1} < t <= t_k (0 when t <= t_0); len(times) when t is past the end."""
-        return int(torch.searchsorted(self.times, torch.tensor([t - self.tol(t)],
-                                                               dtype=torch.float64)))
+        return bisect.bisect_left(self._times, t - self.tol(t))
 
     def points_at(self, i: int, device) -> MatchPoints:
         return MatchPoints(self.x[i].to(device, torch.float32), self.radius.to(device),
