@@ -396,26 +396,20 @@ class _Keyframe:
 
 
 def _read_keyframes(log) -> list[_Keyframe]:
-    from runtime.replay import Record, Spheres
+    from runtime.replay import Spheres
     out: list[_Keyframe] = []
     if KEYFRAME_TOPIC in log.topics:
-        for m in _messages(log, KEYFRAME_TOPIC):
-            if not isinstance(m, Record):
-                continue
-            v = m.values
-            try:
-                k = int(v["count"])
-                x = np.asarray(v["x"], dtype=np.float64).reshape(k, 3)
-                out.append(_Keyframe(
-                    float(v.get("time", m.time)), x,
-                    np.asarray(v["radius"], dtype=np.float64).reshape(k),
-                    np.asarray(v.get("weight", np.ones(k)), dtype=np.float64).reshape(k),
-                    float(v.get("sigma_factor", 0.5)),
-                    np.asarray(v["d1"], dtype=np.float64).reshape(k, 3),
-                    np.asarray(v["sparse"], dtype=bool).reshape(k)))
-            except (KeyError, TypeError, ValueError) as e:
-                raise CommandError(f"{log.path}: malformed keyframe at t = {m.time:.6g} s "
-                                   f"({e})") from None
+        from nodes.control.keyframes import track_from_messages
+        from runtime.mcap_read import recover_messages
+        try:
+            tr = track_from_messages([(t, msg) for _, t, msg in
+                                      recover_messages(log.path, KEYFRAME_TOPIC)])
+        except ValueError as e:
+            raise CommandError(f"{log.path}: {e}") from None
+        radius, weight = tr.radius.double().numpy(), tr.weight.double().numpy()
+        out = [_Keyframe(float(t), tr.x[i].numpy(), radius, weight, tr.sigma_factor,
+                         tr.d1[i].numpy(), tr.sparse[i].numpy())
+               for i, t in enumerate(tr.times.tolist())]
     elif MATCH_POINTS_TOPIC in log.topics:
         for m in _messages(log, MATCH_POINTS_TOPIC):
             if isinstance(m, Spheres) and len(m):
