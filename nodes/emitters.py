@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import replace
+from typing import Literal
 
 import torch
 from pydantic import Field, model_validator
@@ -102,6 +103,10 @@ class FluidBox(_Emitter):
 class SphereParams(EmitterParams):
     center: Vec3 = Field((0.0, 0.2, 0.0), description="centre [m]")
     radius: float = Field(0.05, gt=0, description="radius [m]")
+    fill: Literal["volume", "inside"] = Field(
+        "volume", description="volume: the round(4/3 pi r^3 / s^3) lattice points nearest the "
+        "centre (the drop holds its true volume at any spacing); inside: every lattice point "
+        "within the radius (a coarse lattice then holds up to 25% more or less water)")
 
 
 class Sphere(_Emitter):
@@ -110,10 +115,50 @@ class Sphere(_Emitter):
     Params = SphereParams
 
     def points(self, s):
-        c, r = self.params.center, self.params.radius
-        x = lattice_in_box(tuple(a - r for a in c), tuple(a + r for a in c), s)
-        ct = torch.tensor(c, dtype=torch.float64)
-        return x[((x - ct) ** 2).sum(-1) <= r * r]
+        return lattice_sphere(self.params.center, self.params.radius, s, self.params.fill)
+
+
+def lattice_sphere(center: Vec3, radius: float, spacing: float,
+                   fill: str = "volume") -> torch.Tensor:
+    """Lattice points of a sphere, on a cubic lattice with a point at the centre.
+
+    ``fill="inside"`` keeps every point within the radius; at 2.5 spacings per radius that is
+    81 points for a volume of 65.4 spacings^3 (+24%). ``fill="volume"`` keeps the
+    ``round(4/3 pi r^3 / s^3)`` points nearest the centre instead, so that every resolution
+    holds the same water (mass and momentum match between a preview and its high-resolution
+    run); the outermost shell is cut in lattice order, each point with its mirror image."""
+    c, r = center, radius
+    k = math.ceil(r / spacing) + 1
+    j = torch.arange(-k, k + 1, dtype=torch.float64) * spacing
+    offsets = torch.stack(torch.meshgrid(j, j, j, indexing="ij"), -1).reshape(-1, 3)
+    x = offsets + torch.tensor(c, dtype=torch.float64)  # a lattice centred on the centre
+    d2 = (offsets ** 2).sum(-1)
+    if fill == "inside":
+        return x[d2 <= r * r * (1 + 1e-9)]
+    n = int(round(4.0 / 3.0 * math.pi * r ** 3 / spacing ** 3))
+    key = torch.round(d2 / spacing ** 2 * 1e6)          # shells of equidistant points
+    if n == 0:
+        return x[:0]
+    if n >= len(x):
+        return x
+    cut = torch.sort(key).values[n - 1]
+    keep = key < cut
+    shell = torch.nonzero(key == cut).flatten().tolist()
+    # the lattice is symmetric about the centre: offset i mirrors to len - 1 - i. Take the cut
+    # shell's points with their mirror images, so the drop's centroid stays at the centre.
+    want = n - int(keep.sum())
+    for i in shell:
+        if want <= 0:
+            break
+        if keep[i]:
+            continue
+        keep[i] = True
+        want -= 1
+        mirror = len(x) - 1 - i
+        if want > 0 and not keep[mirror]:
+            keep[mirror] = True
+            want -= 1
+    return x[keep]
 
 
 class Merge(Node):

@@ -4,18 +4,19 @@ their low-resolution preview, as numbers, a plot and a side-by-side picture (SPE
 
 Command line: ``sphgraph compare LR HR [HR2 ...] [--label NAME ...] [--json OUT.json]
 [--plot OUT.png] [--side-by-side OUT.png] [--times t1,t2,...] [--view iso|front|side|top]
-[--sigma M] [--volume spacing|equal] [--device D]``: a short table, and the result of
-``compare_runs`` (plus ``plot`` / ``side_by_side`` entries) as JSON on stdout (the table then
-goes to stderr) or in --json OUT.json (the table on stdout).  Bad input: one line, exit 2.
+[--sigma M] [--deposit cube|point] [--volume spacing|equal] [--device D]``: a short table,
+and the result of ``compare_runs`` (plus ``plot`` / ``side_by_side`` entries) as JSON on
+stdout (the table then goes to stderr) or in --json OUT.json (the table on stdout).  Bad
+input: one line, exit 2.
 
 Python API
 ----------
-``compare_runs(lr_path, hr_paths, *, sigma=None, cell=None, volume="spacing", device="cpu",
-self_check=True)``
+``compare_runs(lr_path, hr_paths, *, sigma=None, cell=None, volume="spacing", deposit="cube",
+device="cpu", self_check=True)``
     ``hr_paths``: ``{label: path}`` (a path may be a run directory holding ``run.mcap``).
     Returns a JSON-ready dict::
 
-        {"lr":    {"path", "spacing", "volume", "spacing_source", "particles", "frames",
+        {"lr":    {"path", "spacing", "volume", "deposit", "spacing_source", "particles", "frames",
                    "match_points", "keyframes"},
          "grid":  {"lo", "hi", "cell", "shape", "sigma", "domain_source"},
          "runs":  {label: {"path", "complete", "spacing", "spacing_source", "particles", "frames",
@@ -45,16 +46,19 @@ emitters' spacing, through a ``param.resolution`` node when wired; else the medi
 nearest-neighbour distance of its first frame) every particle carries the volume
 ``V = s^3``, and
 
-    phi(g) = sum_p V K_sigma(g - x_p),   K_sigma(r) = (2 pi sigma^2)^(-3/2) exp(-|r|^2 / (2 sigma^2))
+    phi(g) = sum_p (C_p * K_sigma)(g),   K_sigma(r) = (2 pi sigma^2)^(-3/2) exp(-|r|^2 / (2 sigma^2))
 
-is a smoothed fluid indicator (about 1 inside the fluid, 0 outside, whatever the resolution).
+with C_p the indicator of the cube of side s centred on x_p (the fluid the particle stands
+for), is a smoothed fluid indicator (about 1 inside the fluid, 0 outside, whatever the
+resolution): a lattice that fills a box has exactly the box's field at any spacing.
+(``deposit="point"``: C_p = V delta(x - x_p) instead, the earlier definition.)
 ``sigma`` (a standard deviation) is fixed in metres for all runs: the LR spacing by default.
 The grid is common to all runs: cell-centred cubes of side ``cell`` (default half the smaller
 of sigma and the LR spacing) covering the LR graph's ``boundary.box_tank`` box (else the LR
 particles' bounding box over all frames, 10% larger), padded by ``4 sigma + cell`` so that no
 smoothed volume leaves it (at most 8M cells: the cell grows beyond that).
-phi is computed by depositing V / cell^3 on the grid with cloud-in-cell (trilinear) weights and
-blurring with the separable, sum-normalised, sampled Gaussian truncated at 4 sigma (float32
+phi is computed by depositing each cube on the grid by its exact overlap with the cells
+(points: V / cell^3 with cloud-in-cell, trilinear, weights) and blurring with the separable, sum-normalised, sampled Gaussian truncated at 4 sigma (float32
 fields, float64 sums); particles outside the grid are clamped to its edge.
 
 **Distance.**  At a frame time t common to both runs (the same time within 1 ns),
@@ -65,10 +69,11 @@ fields, float64 sums); particles outside the grid are clamped to its edge.
 thickness T shifted by d (T >> sigma, d < T).  ``distance`` is the mean of distance_t over the
 common frame times; ``distance_max`` / ``distance_final`` its maximum and last value.
 
-Resolution floor: one box of fluid on lattices of 0.75, 0.6 and 0.4 times the LR spacing
-differs from the LR lattice by 0.4% to 1.2% at sigma = LR spacing (0.2% to 0.6% at 1.5 LR
-spacings): smaller differences are noise.  A larger distance at t = 0 between real runs means
-the emitters made different fluid (``emit.fluid_box`` fills floor(L / s) cells per axis, so a
+Resolution floor: with cubes, one box of fluid on lattices whose spacings divide it gives
+distance 0 at any spacing; as points, lattices of 0.75, 0.6 and 0.4 times the LR spacing
+differ from the LR lattice by 0.4% to 1.2% at sigma = LR spacing.  A sphere is a staircase
+of cubes: the splash's drop at low vs medium resolution leaves 0.1%.  A larger distance at
+t = 0 between real runs means the emitters made different fluid (``emit.fluid_box`` fills floor(L / s) cells per axis, so a
 spacing that does not divide the box leaves a thinner box at that resolution).
 
 **Match-point velocity error.**  At each common frame time t the LR samples come from the LR
@@ -111,8 +116,9 @@ FIELD_DTYPE = torch.float32  # the fields (sums of distances in float64)
 
 DEFINITIONS = {
     "distance": "mean over common frame times of sum_g |phi_LR - phi_HR| / sum_g phi_LR, "
-                "phi(g) = sum_p s^3 K_sigma(g - x_p) (s: the run's spacing; K_sigma: a "
-                "normalised Gaussian of standard deviation sigma) on a common grid over the tank",
+                "phi = sum_p C_p * K_sigma (C_p: the cube of side s, the run's spacing, centred "
+                "on particle p; K_sigma: a normalised Gaussian of standard deviation sigma) on "
+                "a common grid over the tank",
     "distance_growth": "mean over common frame times of distance_t - distance_0: what the "
                        "motion adds to the distance of the two discretisations of the initial "
                        "fluid (distance_initial), which no control can change",
@@ -338,29 +344,61 @@ class OccupancyGrid:
         return {"lo": self.lo.tolist(), "hi": self.hi.tolist(), "cell": self.cell,
                 "shape": list(self.shape), "sigma": self.sigma}
 
-    def field(self, x, volume: float) -> torch.Tensor:
+    @staticmethod
+    def _cic_weights(u: torch.Tensor, n: torch.Tensor):
+        """Cloud-in-cell: the 8 cells around each point (u in cell units) and their trilinear
+        weights; points beyond the grid are clamped to its edge."""
+        u = (u - 0.5).clamp(torch.zeros_like(n), n - 1)
+        i0 = u.floor()
+        f = u - i0
+        i0 = i0.long()
+        top = n.long() - 1
+        corners = torch.tensor([[dx, dy, dz] for dx in (0, 1) for dy in (0, 1) for dz in (0, 1)],
+                               device=u.device)
+        idx = torch.minimum(i0[:, None, :] + corners, top)
+        w = torch.where(corners.bool(), f[:, None, :], 1.0 - f[:, None, :]).prod(-1)
+        return idx, w
+
+    @staticmethod
+    def _cube_weights(u: torch.Tensor, w_cells: float, n: torch.Tensor):
+        """The cells a cube of side ``w_cells`` (cell units) centred at each u overlaps, and
+        the fraction of the cube's volume in each (per axis: the overlap of the interval
+        [u - w/2, u + w/2] with the cell, over w; the product of the three). A lattice whose
+        cubes tile a box deposits exactly that box's cell averages, whatever its spacing.
+        Cubes beyond the grid are clamped to its edge."""
+        half = 0.5 * w_cells
+        u = u.clamp(torch.full_like(n, half), n - half)
+        a, b = u - half, u + half
+        first = a.floor()
+        m = int(math.ceil(w_cells)) + 1                       # cells per axis a cube can touch
+        k = first[:, None, :] + torch.arange(m, device=u.device, dtype=u.dtype)[None, :, None]
+        frac = ((torch.minimum(k + 1, b[:, None, :]) - torch.maximum(k, a[:, None, :]))
+                .clamp_min(0.0) / w_cells)                    # (N, m, 3)
+        k = k.long().clamp(torch.zeros_like(n.long()), n.long() - 1)
+        ix, iy, iz = k[..., 0], k[..., 1], k[..., 2]
+        idx = torch.stack(torch.broadcast_tensors(ix[:, :, None, None], iy[:, None, :, None],
+                                                  iz[:, None, None, :]), -1).reshape(len(u), -1, 3)
+        w = (frac[..., 0][:, :, None, None] * frac[..., 1][:, None, :, None]
+             * frac[..., 2][:, None, None, :]).reshape(len(u), -1)
+        return idx, w
+
+    def field(self, x, volume: float, width: float = 0.0) -> torch.Tensor:
         """phi on the grid (float32, ``shape``) of particles at ``x`` (N, 3), each of volume
-        ``volume``."""
+        ``volume``, deposited as cubes of side ``width`` (exact cell overlaps) or, for
+        ``width`` 0, as points (cloud-in-cell weights)."""
         nx, ny, nz = self.shape
         grid = torch.zeros(nx * ny * nz, dtype=FIELD_DTYPE, device=self.device)
         xt = torch.as_tensor(np.asarray(x), device=self.device).reshape(-1, 3).double()
         if len(xt):
             lo = torch.as_tensor(self.lo, device=self.device)
             n = torch.as_tensor(self.shape, device=self.device, dtype=torch.float64)
-            u = ((xt - lo) / self.cell - 0.5).clamp(torch.zeros_like(n), n - 1)
-            i0 = u.floor()
-            f = u - i0
-            i0 = i0.long()
-            top = torch.as_tensor(self.shape, device=self.device) - 1
-            w0 = volume / self.cell ** 3
-            for dx in (0, 1):
-                for dy in (0, 1):
-                    for dz in (0, 1):
-                        d = torch.tensor([dx, dy, dz], device=self.device)
-                        idx = torch.minimum(i0 + d, top)
-                        w = torch.where(d.bool(), f, 1.0 - f).prod(1) * w0
-                        flat = (idx[:, 0] * ny + idx[:, 1]) * nz + idx[:, 2]
-                        grid.index_add_(0, flat, w.to(FIELD_DTYPE))
+            if width > 0:
+                idx, w = self._cube_weights((xt - lo) / self.cell, width / self.cell, n)
+            else:
+                idx, w = self._cic_weights((xt - lo) / self.cell, n)
+            flat = (idx[..., 0] * ny + idx[..., 1]) * nz + idx[..., 2]
+            grid.index_add_(0, flat.reshape(-1),
+                            (w * (volume / self.cell ** 3)).reshape(-1).to(FIELD_DTYPE))
         g = grid.view(nx, ny, nz)
         for axis, band in enumerate(self._band):
             if band is not None:
@@ -517,6 +555,7 @@ class _Reference:
         self._refs: dict[int, Any] = {}
         self._phi: dict[int, torch.Tensor] = {}
         self.volume_mode = "spacing"
+        self.deposit = "cube"
         self.total_volume = len(first.x) * self.spacing ** 3
 
     def lookup(self, ns: int) -> int | None:
@@ -529,8 +568,13 @@ class _Reference:
         if ns not in self._phi:
             if len(self._phi) > 64:
                 self._phi.clear()
-            self._phi[ns] = self.grid.field(self.frames[ns].x, self.spacing ** 3)
+            self._phi[ns] = self.grid.field(self.frames[ns].x, self.spacing ** 3,
+                                            self.width(self.spacing ** 3))
         return self._phi[ns]
+
+    def width(self, volume: float) -> float:
+        """The side of the cube a particle of ``volume`` is deposited as (0: a point)."""
+        return volume ** (1.0 / 3.0) if self.deposit == "cube" else 0.0
 
     def reference(self, ns: int):
         if self.matcher is None:
@@ -541,6 +585,7 @@ class _Reference:
 
     def describe(self) -> dict[str, Any]:
         return {"path": str(self.path), "spacing": self.spacing, "volume": self.volume_mode,
+                "deposit": self.deposit,
                 "spacing_source": self.spacing_source,
                 "particles": len(self.frames[min(self.frames)].x), "frames": len(self.frames),
                 "match_points": self.matcher.k if self.matcher else 0,
@@ -567,7 +612,7 @@ def _compare_one(ref: _Reference, path) -> dict[str, Any]:
         if ns is None:
             continue
         times.append(ref.frames[ns].time)
-        dist.append(field_distance(ref.phi(ns), ref.grid.field(f.x, vol)))
+        dist.append(field_distance(ref.phi(ns), ref.grid.field(f.x, vol, ref.width(vol))))
         r = ref.reference(ns)
         if r is None:
             continue
@@ -617,8 +662,8 @@ def _time_range(frames: Mapping[int, Frame]) -> str:
 
 
 def compare_runs(lr_path, hr_paths: Mapping[str, Any], *, sigma: float | None = None,
-                 cell: float | None = None, volume: str = "spacing", device: Any = "cpu",
-                 self_check: bool = True) -> dict[str, Any]:
+                 cell: float | None = None, volume: str = "spacing", deposit: str = "cube",
+                 device: Any = "cpu", self_check: bool = True) -> dict[str, Any]:
     """Distance and match-point velocity error of every HR run from the LR preview (see the
     module docstring for the result's layout and the definitions).  ``sigma``: smoothing
     width [m] (default the LR spacing); ``cell``: grid cell [m] (default sigma / 2);
@@ -629,8 +674,11 @@ def compare_runs(lr_path, hr_paths: Mapping[str, Any], *, sigma: float | None = 
         raise CommandError("give at least one HR run to compare with the preview")
     if volume not in ("spacing", "equal"):
         raise CommandError(f"volume must be 'spacing' or 'equal', got {volume!r}")
+    if deposit not in ("cube", "point"):
+        raise CommandError(f"deposit must be 'cube' or 'point', got {deposit!r}")
     ref = _Reference(lr_path, sigma, cell, device)
     ref.volume_mode = volume
+    ref.deposit = deposit
     runs = {str(label): _compare_one(ref, _resolve(p)) for label, p in hr_paths.items()}
     out: dict[str, Any] = {"lr": ref.describe(),
                            "grid": {**ref.grid.describe(), "domain_source": ref.domain_source},
@@ -859,6 +907,7 @@ def cmd_compare(args) -> int:
     runs = dict(zip(labels, hr))
     try:
         result = compare_runs(args.lr, runs, sigma=args.sigma, volume=args.volume,
+                              deposit=args.deposit,
                               device=args.device)
         if args.plot:
             result["plot"] = plot_distance(result, args.plot)
@@ -906,6 +955,10 @@ def add_parser(sub) -> None:
                    help="camera of --side-by-side (default iso)")
     p.add_argument("--sigma", type=float, metavar="M",
                    help="smoothing width [m] (default: the LR spacing)")
+    p.add_argument("--deposit", default="cube", choices=["cube", "point"],
+                   help="each particle is the cube of fluid its spacing stands for (default: "
+                        "a box is the same field at every spacing) or a point (the lattice "
+                        "then shows through near every surface: 0.4%% to 1.2%% of distance)")
     p.add_argument("--volume", default="spacing", choices=["spacing", "equal"],
                    help="particle volume in the occupancy field: spacing^3 (default) or the "
                         "LR fluid volume shared equally (ignores a total-volume difference)")

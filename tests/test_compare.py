@@ -159,6 +159,37 @@ def test_resolution_independence(tmp_path):
     assert compare_runs(lr, {"x": shifted})["runs"]["x"]["distance"] > 0.1
 
 
+def test_cube_deposit_makes_a_box_the_same_at_every_spacing(tmp_path):
+    """A box filled by lattices whose spacings divide it: every particle's cube tiles the box,
+    so the fields are equal (distance 0 up to float32) with the default cube deposit; as points
+    the lattices differ by their second moments near the faces."""
+    lo, hi = [0.04, 0.02, 0.04], [0.16, 0.14, 0.16]
+    lr = write_run(tmp_path / "lr", steady(lattice(lo, hi, 0.01), 0.0), 0.01)
+    runs = {f"s={s}": write_run(tmp_path / f"hr{s}", steady(lattice(lo, hi, s), 0.0), s)
+            for s in (0.006, 0.004, 0.02 / 3, 0.0075)}
+    cube = compare_runs(lr, runs)
+    point = compare_runs(lr, runs, deposit="point")
+    assert cube["lr"]["deposit"] == "cube" and point["lr"]["deposit"] == "point"
+    for k in runs:
+        assert cube["runs"][k]["distance"] < 1e-5, (k, cube["runs"][k]["distance"])
+        assert point["runs"][k]["distance"] > 0.003, (k, point["runs"][k]["distance"])
+
+
+def test_cube_weights_conserve_volume_and_follow_the_overlap():
+    """Hand-computed overlaps: a cube of 1.5 cells from u = 2.0 to 3.5 along x puts 2/3 of
+    its volume in cell 2 and 1/3 in cell 3; weights always sum to one, also at the edge."""
+    n = torch.tensor([10.0, 10.0, 10.0], dtype=torch.float64)
+    u = torch.tensor([[2.75, 5.5, 5.5], [0.1, 9.9, 4.0]], dtype=torch.float64)
+    idx, w = compare.OccupancyGrid._cube_weights(u, 1.5, n)
+    assert torch.allclose(w.sum(1), torch.ones(2, dtype=torch.float64))
+    x_share = {}
+    for i, wi in zip(idx[0].tolist(), w[0].tolist()):
+        x_share[i[0]] = x_share.get(i[0], 0.0) + wi
+    x_share = {k: v for k, v in x_share.items() if v > 0}
+    assert x_share == pytest.approx({2: 2 / 3, 3: 1 / 3})
+    assert int(idx.min()) >= 0 and int(idx.max()) <= 9
+
+
 def test_spacing_from_the_particles_without_a_graph(tmp_path):
     x = lattice([0.04, 0.02, 0.04], [0.16, 0.14, 0.16], 0.005)
     lr = write_run(tmp_path / "lr", steady(lattice([0.04, 0.02, 0.04], [0.16, 0.14, 0.16],
