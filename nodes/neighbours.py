@@ -1,8 +1,13 @@
 """Neighbour search node: fixed-radius pairs for the kernel support h, with a Verlet skin.
 
-Backends (``nodes.search``): ``cell_list`` (default on every device: counting sort by cell, scan
-of the 27 neighbouring cells), ``cluster`` (torch-cluster's radius search; on CUDA it is brute
-force and it truncates at ``max_neighbors``, which here is an error, never silent), ``brute``.
+Backends (``nodes.search``): ``auto`` (the default: ``native`` on the CPU when it builds, else
+``cell_list``; the two give the same pairs bit for bit, so the choice never changes a result),
+``cell_list`` (counting sort by cell, scan of the 27 neighbouring cells, pure torch, every
+device), ``native`` (the same idea in C++ / OpenMP, CPU only, compiled once at first use, 3x
+faster than cell_list at 100k points; the walls are searched with ``radius_pairs`` against the
+static samples),
+``cluster`` (torch-cluster's radius search; on CUDA it is brute force and it truncates at
+``max_neighbors``, which here is an error, never silent), ``brute``.
 
 Verlet skin (``skin`` > 0, a fraction of h): the list is searched with radius h (1 + skin) and
 kept for as many steps as it stays complete. It is rebuilt as soon as any particle has moved more
@@ -26,12 +31,14 @@ from graph import Node, NodeParams, Port
 from nodes.errors import NodeError
 from nodes.pairs import mark_sorted, pair_geometry
 from nodes.search import NeighbourOverflowError, build_index, query_index, radius_pairs
+from nodes.search.native import NativeUnavailableError, native_available
 from nodes.types import BOUNDARY, NEIGHBOURS, PARTICLES, Boundary, Neighbours, Particles
 
 
 class NeighbourParams(NodeParams):
-    backend: Literal["cell_list", "cluster", "brute"] = Field(
-        "cell_list", description="search algorithm")
+    backend: Literal["auto", "cell_list", "native", "cluster", "brute"] = Field(
+        "auto", description="search algorithm; auto: native on the CPU when it builds (the "
+        "same pairs as cell_list, faster), else cell_list")
     max_neighbors: int = Field(256, ge=1, le=100_000, description="capacity per particle of "
                                "the cluster backend (reaching it is an error)")
     skin: float = Field(0.1, ge=0.0, le=1.0, description="Verlet skin as a fraction of the "
@@ -50,6 +57,7 @@ class NeighbourSearch(Node):
 
     def setup(self, ctx):
         self._verlet = None
+        self._backend = None     # what "auto" resolved to, on the first search
         self.builds = 0          # searches done (tests, benchmarks)
         self.reuses = 0          # steps served from the kept list
 
@@ -63,6 +71,8 @@ class NeighbourSearch(Node):
             i, j, bi, bj = self._verlet["pairs"]
             self.reuses += 1
         else:
+            if self._backend is None:
+                self._backend = self._resolve(ctx, particles.device)
             i, j, bi, bj = self._search(particles, boundary, h + skin)
             self.builds += 1
             self._verlet = None if skin <= 0 else {
@@ -89,21 +99,37 @@ class NeighbourSearch(Node):
         margin = 16.0 * torch.finfo(p.x.dtype).eps * (big + p.support + skin)
         return math.sqrt(d2) < 0.5 * skin - margin
 
+    def _resolve(self, ctx, device: torch.device) -> str:
+        """The backend to search with: the parameter, or for ``auto`` native on the CPU when
+        it builds (compiling it now, once per machine, when it is not cached), else cell_list
+        with a one-line warning saying why."""
+        if self.params.backend != "auto":
+            return self.params.backend
+        if torch.device(device).type != "cpu":
+            return "cell_list"
+        ok, reason = native_available()
+        if not ok:
+            ctx.warn(self.id, f"the native neighbour search is unavailable ({reason}); "
+                     "searching with cell_list (the same pairs, slower)")
+            return "cell_list"
+        return "native"
+
     def _search(self, particles: Particles, boundary: Boundary | None, radius: float):
         q, x = self.params, particles.x
+        backend = self._backend or (q.backend if q.backend != "auto" else "cell_list")
         try:
-            i, j = radius_pairs(x, None, radius, backend=q.backend,
+            i, j = radius_pairs(x, None, radius, backend=backend,
                                 max_neighbors=q.max_neighbors)
-            if boundary is not None and q.backend == "cell_list":
+            if boundary is not None and backend == "cell_list":
                 bi, bj = query_index(self._wall_index(boundary, radius), x)
             elif boundary is not None:
-                bi, bj = radius_pairs(x, boundary.x, radius, backend=q.backend,
+                bi, bj = radius_pairs(x, boundary.x, radius, backend=backend,
                                       max_neighbors=q.max_neighbors)
             else:
                 bi = bj = torch.zeros(0, dtype=torch.int64, device=particles.device)
         except NeighbourOverflowError as e:
             raise NodeError(self.id, str(e), "max_neighbors") from None
-        except ImportError as e:
+        except (ImportError, NativeUnavailableError) as e:
             raise NodeError(self.id, str(e), "backend") from None
         return i, j, bi, bj
 

@@ -514,7 +514,7 @@ def test_bad_arguments(backend):
 
 
 def test_unknown_backend():
-    assert BACKENDS == ("cell_list", "cluster", "brute")
+    assert BACKENDS == ("cell_list", "native", "cluster", "brute")
     with pytest.raises(ValueError, match="unknown backend"):
         radius_pairs(random_points(3, 0), None, 0.5, backend="kdtree")
 

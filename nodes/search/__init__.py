@@ -2,11 +2,14 @@
 
 ``radius_pairs(query, source, radius)`` returns every pair (i, j) with
 ``((query[i] - source[j]) ** 2).sum(-1) < radius ** 2`` (strict, squared distance in the input
-dtype), as two int64 tensors sorted by i then j. Three interchangeable backends give the same
+dtype), as two int64 tensors sorted by i then j. Four interchangeable backends give the same
 pairs, bit for bit:
 
 - ``cell_list`` (default, every device): pure torch cell list, see :mod:`nodes.search.cell_list`.
   It never truncates; ``max_neighbors`` is ignored.
+- ``native`` (CPU, float32 / float64): a C++ / OpenMP counting-sort cell list compiled at first
+  use, see :mod:`nodes.search.native` (needs a C++ compiler; ``native_available()`` says whether
+  it builds). Never truncates; ``max_neighbors`` is ignored.
 - ``cluster``: torch-cluster's ``radius`` (nanoflann kd-tree on the CPU, brute force O(N*M) on
   CUDA). torch-cluster silently drops neighbours beyond ``max_num_neighbors``; this wrapper raises
   :class:`NeighbourOverflowError` instead of letting a truncation pass. Needs the ``cluster`` extra.
@@ -25,7 +28,7 @@ import torch
 __all__ = ["BACKENDS", "CellIndex", "NeighbourOverflowError", "build_index", "query_index",
            "radius_pairs"]
 
-BACKENDS = ("cell_list", "cluster", "brute")
+BACKENDS = ("cell_list", "native", "cluster", "brute")
 
 
 class NeighbourOverflowError(ValueError):
@@ -108,9 +111,10 @@ def radius_pairs(query: torch.Tensor, source: torch.Tensor | None, radius: float
 
     ``max_neighbors`` only matters for ``backend="cluster"``, which raises
     :class:`NeighbourOverflowError` when any query particle reaches it (torch-cluster truncates
-    silently). ``cell_list`` and ``brute`` never truncate and ignore it.
+    silently). ``cell_list``, ``native`` and ``brute`` never truncate and ignore it.
     Raises ``ValueError`` for radius <= 0 or non-finite, non-finite positions, bad shapes or
-    dtypes, an unknown backend.
+    dtypes, an unknown backend; ``native`` also when it cannot be built
+    (``nodes.search.native.NativeUnavailableError``) and for CUDA or half-precision inputs.
     """
     if backend not in BACKENDS:
         raise ValueError(f"neighbour search: unknown backend {backend!r}; "
@@ -120,6 +124,9 @@ def radius_pairs(query: torch.Tensor, source: torch.Tensor | None, radius: float
     if backend == "cell_list":
         from nodes.search.cell_list import radius_pairs_cell_list
         return radius_pairs_cell_list(query, source, radius)
+    if backend == "native":
+        from nodes.search.native import radius_pairs_native
+        return radius_pairs_native(query, source, radius)
     if backend == "cluster":
         from nodes.search.cluster import radius_pairs_cluster
         return radius_pairs_cluster(query, source, radius, max_neighbors=max_neighbors)

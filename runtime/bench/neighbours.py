@@ -3,16 +3,20 @@
 Points: a cubic lattice of n^3 ~ N points at spacing d, each moved by up to 0.25 d per
 coordinate (seeded), searched against themselves with radius h = 2 d (the simulator's kernel
 support; about 33 neighbours a point). Per size and backend: the best wall time of
-``--repeats`` calls after one warm-up call, the peak memory during the calls (RSS rise on the
+``--repeats`` calls after one warm-up call (the timed calls of the backends interleaved, so that
+all of them see the same machine load), the peak memory during the calls (RSS rise on the
 CPU, torch.cuda.max_memory_allocated on CUDA) of the first (warm-up) call, a lower bound on the
 CPU where the allocator reuses memory freed by the case before; ``result_bytes`` is the size of
-the pairs returned; and agreement with the cell list (the same pairs, exactly).
+the pairs returned; agreement with the first backend (the same pairs, exactly); the ratio of
+each time to the cell list's and to radius_graph's.
 
 Backends: ``cell_list`` (nodes.search, the default), ``cluster`` (the same call through the
 exact wrapper nodes.search.cluster: torch-cluster's radius plus sorting and the truncation
 check), ``radius_graph`` (torch_cluster.radius_graph called directly, as a user would: the
 figure issue 7's "5x faster" bar compares with), ``brute`` (all pairs, chunked; only up to
-``--brute-max`` points). When torch-cluster is not installed its rows say so.
+``--brute-max`` points), ``native`` (the C++ / OpenMP cell list, nodes.search.native; compiled,
+if not cached, before anything is timed). When torch-cluster is not installed, or the native
+extension does not build, their rows say so.
 """
 from __future__ import annotations
 
@@ -24,7 +28,7 @@ from runtime.bench.common import (PeakMemory, json_line, machine, parse_list, po
                                   set_threads, write_json)
 from runtime.devices import pick_device, synchronize
 
-BACKENDS = ("cell_list", "cluster", "radius_graph", "brute")
+BACKENDS = ("cell_list", "native", "cluster", "radius_graph", "brute")
 
 
 def points(n_target: int, device: torch.device, seed: int = 0) -> tuple[torch.Tensor, float]:
@@ -46,6 +50,12 @@ def cluster_available() -> tuple[bool, str]:
                       f"{str(e).splitlines()[0] if str(e) else ''})"
 
 
+def native_available() -> tuple[bool, str]:
+    """Whether the native backend builds (building it now, before any timing)."""
+    from nodes.search.native import native_available as available
+    return available()
+
+
 def _search(backend: str, x: torch.Tensor, h: float, max_neighbors: int):
     from nodes.search import radius_pairs
     if backend == "radius_graph":
@@ -63,59 +73,70 @@ def bench_size(n_target: int, backends, device: torch.device, repeats: int, brut
                max_neighbors: int) -> list[dict]:
     x, h = points(n_target, device)
     n = x.shape[0]
-    rows, ref = [], None
+    rows, ref, cases = [], None, []
     have_cluster, why = cluster_available()
+    have_native, why_native = native_available() if "native" in backends else (False, "")
     for backend in backends:
         row = {"points": n, "radius": h, "backend": backend, "device": str(device)}
+        rows.append(row)
         if backend in ("cluster", "radius_graph") and not have_cluster:
             row.update(status="unavailable", note=why)
-            rows.append(row)
+            continue
+        if backend == "native" and not have_native:
+            row.update(status="unavailable", note=why_native)
             continue
         if backend == "brute" and n > brute_max:
             row.update(status="skipped", note=f"brute force only up to --brute-max {brute_max}")
-            rows.append(row)
             continue
         if backend == "radius_graph" and device.type == "cuda":
             row["note"] = "torch-cluster on CUDA is brute force O(N^2)"
         try:
             with PeakMemory(device) as mem:      # the first call: warm-up, memory, the result
-                pairs = _search(backend, x, h, max_neighbors)
-            times = []
-            for _ in range(repeats):
-                synchronize(device)
-                t0 = time.perf_counter()
-                pairs = _search(backend, x, h, max_neighbors)
-                synchronize(device)
-                times.append(time.perf_counter() - t0)
+                i, j = _search(backend, x, h, max_neighbors)
         except Exception as e:        # a backend failing (e.g. truncation) is a result too
             row.update(status="error", note=f"{type(e).__name__}: {e}")
-            rows.append(row)
             continue
-        i, j = pairs
         keys = _keys(i, j, n)
         if ref is None:
             ref = keys
         exact = bool(keys.shape == ref.shape and torch.equal(keys, ref))
         row.update(status="ok", pairs=int(i.numel()), neighbours_per_point=i.numel() / n,
-                   best_s=min(times), median_s=sorted(times)[len(times) // 2], repeats=repeats,
-                   peak_memory_bytes=mem.peak, memory_delta_bytes=mem.delta,
+                   repeats=repeats, peak_memory_bytes=mem.peak, memory_delta_bytes=mem.delta,
                    memory_kind=mem.kind, bytes_per_point=mem.delta / n,
                    result_bytes=i.element_size() * i.numel() + j.element_size() * j.numel(),
                    agrees_with=backends[0], exact=exact)
         if not exact:
             row["pair_count_difference"] = int(keys.numel() - ref.numel())
-        rows.append(row)
-        del pairs, i, j, keys
-    base = next((r for r in rows if r["backend"] == "cell_list" and r["status"] == "ok"), None)
-    if base:
-        for r in rows:
-            if r.get("status") == "ok":
-                r["time_vs_cell_list"] = r["best_s"] / base["best_s"]
+        del i, j, keys
+        cases.append((row, backend, []))
+    # timed calls interleaved across the backends, so that all of them see the same load
+    for _ in range(repeats):
+        for row, backend, times in cases:
+            if row["status"] != "ok":
+                continue
+            try:
+                synchronize(device)
+                t0 = time.perf_counter()
+                pairs = _search(backend, x, h, max_neighbors)
+                synchronize(device)
+                times.append(time.perf_counter() - t0)
+                del pairs
+            except Exception as e:
+                row.update(status="error", note=f"{type(e).__name__}: {e}")
+    for row, _, times in cases:
+        if row["status"] == "ok":
+            row.update(best_s=min(times), median_s=sorted(times)[len(times) // 2])
+    for name in ("cell_list", "radius_graph"):
+        base = next((r for r in rows if r["backend"] == name and r["status"] == "ok"), None)
+        if base:
+            for r in rows:
+                if r.get("status") == "ok":
+                    r[f"time_vs_{name}"] = r["best_s"] / base["best_s"]
     return rows
 
 
 def add_parser(sub) -> None:
-    p = sub.add_parser("neighbours", help="cell list vs torch-cluster vs brute force: time, "
+    p = sub.add_parser("neighbours", help="cell list vs native vs torch-cluster vs brute force: time, "
                        "memory, exact agreement")
     p.add_argument("--sizes", default="10000,100000,1000000",
                    help="point counts (default 10000,100000,1000000)")
@@ -169,6 +190,9 @@ def _describe(r: dict) -> str:
     if r["status"] != "ok":
         return f"{head} {r['status']}: {r.get('note', '')}"
     mem, res = r["memory_delta_bytes"] / 2**20, r["result_bytes"] / 2**20
-    return (f"{head} {1e3 * r['best_s']:10.1f} ms  {r['time_vs_cell_list']:6.2f}x cell list  "
+    rg = r.get("time_vs_radius_graph")
+    vs_rg = f"  {1 / rg:6.2f}x faster than radius_graph" if rg else ""
+    vs_cl = f"{r['time_vs_cell_list']:6.2f}x cell list" if "time_vs_cell_list" in r else ""
+    return (f"{head} {1e3 * r['best_s']:10.1f} ms  {vs_cl}  "
             f"{r['neighbours_per_point']:5.1f} nb/pt  +{mem:7.1f} MiB (result {res:.1f})  "
-            f"{'exact' if r['exact'] else 'DIFFERS'}")
+            f"{'exact' if r['exact'] else 'DIFFERS'}{vs_rg}")

@@ -1,0 +1,163 @@
+"""Native neighbour search backend: a C++ / OpenMP counting-sort cell list (``backend="native"``).
+
+``radius_pairs_native(query, source, radius)`` has exactly the contract of
+``nodes.search.radius_pairs``: int64 ``(i, j)``, (i, j) a pair iff
+``((query[i] - source[j]) ** 2).sum(-1) < radius ** 2`` in the input dtype (the sum taken as
+``(dx*dx + dy*dy) + dz*dz``, the order of torch's ``sum`` over three elements, without fused
+multiply-adds), sorted by i then j, ``source=None`` a self search without i == j; bit for bit the
+pairs of the ``brute`` and ``cell_list`` backends. float32 and float64 CPU tensors; queries may
+lie anywhere (far away, huge coordinates), any size including empty. The algorithm is described
+at the top of ``native_cell_list.cpp``: cells r'/2 wide, fine along the largest axis, sources
+counting-sorted, queries scanned in cell order in blocks on torch's OpenMP threads
+(``torch.set_num_threads``), each query's short list sorted, one prefix sum and a parallel
+copy into the output. Deterministic (independent of the thread count); memory linear in the
+number of points and pairs; 32-bit indices inside while they fit.
+
+The extension is compiled once, at first use, by ``torch.utils.cpp_extension.load`` from the
+``native_cell_list.cpp`` shipped next to this file (a C++ compiler and ``ninja`` are needed;
+``ninja`` is a dependency of the package) and cached in torch's extensions directory
+(``$TORCH_EXTENSIONS_DIR``, default ``~/.cache/torch_extensions``); later processes load the
+cached build in well under a second. :func:`native_available` says whether it builds; when it
+does not, selecting the backend raises :class:`NativeUnavailableError` (a ``ValueError``) with
+the reason in one line.
+"""
+from __future__ import annotations
+
+import os
+import re
+import shutil
+import sys
+import threading
+from pathlib import Path
+
+import torch
+
+from nodes.search import _check_finite, _check_inputs, _empty_pairs
+
+__all__ = ["NativeUnavailableError", "native_available", "radius_pairs_native"]
+
+SOURCE = Path(__file__).with_name("native_cell_list.cpp")
+EXTENSION_NAME = "sphgraph_native_cell_list"
+CFLAGS = ["-O3", "-fopenmp", "-ffp-contract=off", "-std=c++17"]
+LDFLAGS = ["-fopenmp"]
+
+_lock = threading.Lock()
+_state: dict = {}            # "module" once built, or "error" (the one-line reason)
+
+
+class NativeUnavailableError(ValueError):
+    """The native backend cannot serve this search: it could not be built or loaded on this
+    machine, or the input is on another device or of another dtype than it supports."""
+
+
+_TELLING = re.compile(r"error:|not found|no such file|cannot|fatal|undefined", re.IGNORECASE)
+
+
+def _one_line(e: BaseException) -> str:
+    """The gist of a build error in one line: its head plus the most telling line of the
+    compiler output (torch's message starts with the whole command line)."""
+    lines = [ln.strip() for ln in str(e).strip().splitlines() if ln.strip()]
+    if not lines:
+        return type(e).__name__
+    head = lines[0] if len(lines) == 1 else lines[0].split(": [", 1)[0]
+    telling = next((ln for ln in lines[1:] if _TELLING.search(ln)), None)
+    text = f"{head}: {telling}" if telling else head
+    return f"{type(e).__name__}: {text[:400]}"
+
+
+def _ensure_ninja_on_path() -> None:
+    """torch's build runs ``ninja`` from PATH; the pip package puts it next to the interpreter,
+    which is not on PATH when a virtual environment's python is run without activating it."""
+    if shutil.which("ninja"):
+        return
+    dirs = [os.path.dirname(sys.executable)]
+    try:
+        import ninja  # the pip package
+        dirs.insert(0, getattr(ninja, "BIN_DIR", ""))
+    except ImportError:
+        pass
+    for d in dirs:
+        if d and os.path.exists(os.path.join(d, "ninja")):
+            os.environ["PATH"] = d + os.pathsep + os.environ.get("PATH", "")
+            return
+
+
+def _build():
+    from torch.utils import cpp_extension
+    _ensure_ninja_on_path()
+    compiler = os.environ.get("CXX", "c++")
+    if shutil.which(compiler) is None:
+        raise RuntimeError(f"no C++ compiler: {compiler!r} is not on PATH (install g++ or set CXX)")
+    if shutil.which("ninja") is None:
+        raise RuntimeError("ninja is not installed (pip install ninja)")
+    if not SOURCE.is_file():
+        raise FileNotFoundError(f"{SOURCE} is missing from the installed package")
+    try:
+        built = Path(cpp_extension._get_build_directory(EXTENSION_NAME, False)) / \
+            f"{EXTENSION_NAME}.so"
+    except Exception:           # a private helper: only decides whether to say something
+        built = None
+    if built is None or not built.exists():
+        print("sphgraph: compiling the native neighbour search (once per machine, about 30-60 s)",
+              file=sys.stderr, flush=True)
+    return cpp_extension.load(name=EXTENSION_NAME, sources=[str(SOURCE)], extra_cflags=CFLAGS,
+                              extra_ldflags=LDFLAGS, verbose=False)
+
+
+def _extension():
+    """The compiled module, built on first use; raises :class:`NativeUnavailableError`."""
+    if "module" not in _state and "error" not in _state:
+        with _lock:
+            if "module" not in _state and "error" not in _state:
+                try:
+                    _state["module"] = _build()
+                except Exception as e:          # missing compiler / ninja, compile error, ...
+                    _state["error"] = _one_line(e)
+    if "error" in _state:
+        raise NativeUnavailableError(f"neighbour search: the native backend is unavailable "
+                                     f"({_state['error']}); use backend cell_list")
+    return _state["module"]
+
+
+def native_available() -> tuple[bool, str]:
+    """``(True, "")`` if the extension builds and loads (building it now if needed), else
+    ``(False, reason)``."""
+    try:
+        _extension()
+        return True, ""
+    except NativeUnavailableError:
+        return False, _state["error"]
+
+
+def radius_pairs_native(query: torch.Tensor, source: torch.Tensor | None, radius: float, *,
+                        wide_index: bool | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """Exact fixed-radius pairs by the native cell list; same contract as
+    ``nodes.search.radius_pairs``. CPU tensors, float32 or float64.
+
+    ``wide_index`` (a test knob): int64 indices inside (True) or int32 (False, only valid below
+    2**31 - 1 points); None picks int32 whenever it fits. Both give the same pairs.
+    """
+    r = _check_inputs(query, source, radius, check_finite=False)   # finiteness: in C++
+    if query.device.type != "cpu":
+        raise NativeUnavailableError(f"neighbour search: the native backend runs on the CPU only (query is on "
+                         f"{query.device}); use backend cell_list")
+    if query.dtype not in (torch.float32, torch.float64):
+        raise NativeUnavailableError(f"neighbour search: the native backend takes float32 or float64 "
+                         f"(got {query.dtype}); use backend cell_list")
+    ext = _extension()
+    self_search = source is None
+    q = query.contiguous()
+    s = q if self_search else source.contiguous()
+    wide = max(q.shape[0], s.shape[0]) >= 2**31 - 1
+    if wide_index is not None:
+        if not wide_index and wide:
+            raise ValueError("native cell list: more than 2**31 - 2 points need wide_index")
+        wide = bool(wide_index)
+    i, j, status = ext.radius_pairs(q, s, self_search, r, wide)
+    if status:
+        name, x = ("query", query) if status == 1 else ("source", source)
+        _check_finite(name, x)
+        raise AssertionError("native cell list reported non-finite positions")   # unreachable
+    if i.numel() == 0:
+        return _empty_pairs(query.device)
+    return i, j

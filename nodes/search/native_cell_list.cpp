@@ -1,0 +1,469 @@
+// Native (C++ / OpenMP) cell list for exact fixed-radius neighbour search.
+//
+// Built at first use by nodes/search/native.py (torch.utils.cpp_extension.load); see the
+// docstring there for the contract. In short: every pair (i, j) with
+// ((q_i - s_j) ** 2).sum(-1) < r ** 2, computed in the input dtype exactly as the brute force
+// does ((dx*dx + dy*dy) + dz*dz, no fused multiply-add: built with -ffp-contract=off), sorted by
+// i then j, int64; a self search leaves out i == j.
+//
+// Layout. The axis with the largest extent of the sources is the major axis. Cells are r'/K
+// wide along the two minor axes (a row of cells along the major axis is a column) and r'/D long
+// along the major axis (r' is r padded by more than any rounding, see padded_radius). Sources
+// are counting-sorted by the linear cell key (z * ny + y) * nx + x, so a column is one
+// contiguous run of the sorted array, its cells in order, and a start table gives each cell's
+// first sorted position. When that table would exceed 4 M + 2^20 cells (sparse scenes, huge
+// coordinate ranges) D is halved, and below D = 1 the table is replaced by the sorted list of
+// occupied cells, looked up by binary search (same pairs, slower).
+//
+// Scan. A query visits the (2K + 1)^2 columns around its own (K = 1: 9 columns r' wide); a
+// column whose minor-plane gap g to the query is at least r' is skipped, in the others only the
+// cells within sqrt(r'^2 - g^2) of the query along the major axis, one contiguous range of the
+// sorted array (the half-widths come from a small table over g in steps of 1/Q column, rounded
+// towards more cells). Every bound is conservative (cells only prune) and the exact test
+// decides, LANES candidates at a time with the tail masked (no data-dependent branch per
+// candidate). Queries are taken in cell order (locality), in blocks of BLOCK; each block collects
+// its hits (original source indices) query by query and sorts each query's short list (by rank,
+// branch-free), so a query's neighbours come out in increasing j. Blocks are fixed, so the result
+// does not depend on the threads. Then one parallel pass writes the int64 output at each query's
+// offset (prefix sum of the counts), on transparent huge pages where the OS offers them.
+//
+// A cross search skips queries farther than r' (plus two cells) from the sources' bounding box
+// along some axis: any position, however far or large, is safe. Memory is linear in N, M and
+// the number of pairs (the hits are held once as index_t, once in the int64 output).
+#include <torch/extension.h>
+
+#include <omp.h>
+
+#if defined(__linux__)
+#include <stdlib.h>
+#include <sys/mman.h>
+#endif
+
+#include <algorithm>
+#include <array>
+#include <cmath>
+#include <cstdint>
+#include <exception>
+#include <limits>
+#include <tuple>
+#include <vector>
+
+namespace {
+
+constexpr int K = 1;               // columns r'/K wide: a query scans (2K + 1)^2 columns
+constexpr int64_t BLOCK = 256;     // queries per unit of parallel work
+constexpr int LANES = 8;           // candidates tested at once (a fixed-length, vectorised loop)
+constexpr size_t RANK_SORT_MAX = 64;  // longer lists of hits: std::sort
+constexpr double SLACK = 1.0 / 64; // cells added to each end of a major-axis range
+constexpr int Q = 32;              // gaps to a column are tabulated in steps of 1/Q column
+constexpr double FLOOR_OFF = 64.0; // > reach + 2 + w: makes the floor a truncation
+
+// Radius deciding which cells to scan: above r by more than any rounding can move a pair (a
+// pair accepted by the float test is at most a few eps of the dtype beyond r; float64 cell
+// coordinates are off by a few eps64 * |x|). The same formula as the pure-torch cell list.
+double padded_radius(double r, double eps, double max_abs) {
+  return r * (1.0 + 64.0 * eps) + 64.0 * std::ldexp(1.0, -52) * (max_abs + r);
+}
+
+// The grid: cell sizes, origins and counts per original axis (0, 1, 2).
+struct Grid {
+  int mj = 0, ay = 1, az = 2;       // major axis, the two minor axes
+  double size[3] = {1, 1, 1};       // cell size per axis
+  double origin[3] = {0, 0, 0};     // floor(lo / size): cell coordinates start at 0
+  int64_t n[3] = {1, 1, 1};         // cells per axis
+  double reach[3] = {K, K, K};      // r' in cells per axis (K minor, D major)
+  bool dense = true;
+
+  double coord(double x, int a) const { return x / size[a] - origin[a]; }
+  int64_t cell(double x, int a) const {     // clamped: conservative, and safe for rounding
+    double u = std::floor(coord(x, a));
+    return static_cast<int64_t>(std::min(std::max(u, 0.0), static_cast<double>(n[a] - 1)));
+  }
+};
+
+using Key3 = std::array<int64_t, 3>;         // (z, y, x) cell of the sparse layout
+
+template <typename index_t>
+struct Table {
+  // dense: start[(z * ny + y) * nx + x] is the first sorted position of a cell, size cells + 1;
+  // sparse: the sorted occupied cells and their first sorted positions (size cells + 1)
+  std::vector<index_t> start;
+  std::vector<Key3> cells;
+
+  // sorted positions [first, last) of cells x0..x1 of column (y, z)
+  void range(const Grid& g, int64_t y, int64_t z, int64_t x0, int64_t x1, index_t& first,
+             index_t& last) const {
+    if (g.dense) {
+      int64_t base = (z * g.n[g.ay] + y) * g.n[g.mj];
+      first = start[base + x0];
+      last = start[base + x1 + 1];
+      return;
+    }
+    auto lo = std::lower_bound(cells.begin(), cells.end(), Key3{z, y, x0});
+    auto hi = std::lower_bound(lo, cells.end(), Key3{z, y, x1 + 1});
+    first = start[lo - cells.begin()];
+    last = start[hi - cells.begin()];
+  }
+};
+
+template <typename scalar_t>
+int64_t count_nonfinite(const scalar_t* x, int64_t n) {
+  int64_t bad = 0;
+#pragma omp parallel for reduction(+ : bad) schedule(static)
+  for (int64_t k = 0; k < n; ++k) {
+    bad += !(std::isfinite(x[3 * k]) && std::isfinite(x[3 * k + 1]) && std::isfinite(x[3 * k + 2]));
+  }
+  return bad;
+}
+
+// Sort the n distinct values of a[] ascending. Short lists (a query's ~30 hits) by rank: each
+// value goes to the number of values below it, a branch-free, vectorised O(n^2) count that
+// beats std::sort's mispredicted branches at these lengths.
+template <typename index_t>
+void sort_small(index_t* a, size_t n) {
+  if (n > RANK_SORT_MAX) {
+    std::sort(a, a + n);
+    return;
+  }
+  // padded to a multiple of 8 with the largest value, which is below no value: a fixed-stride
+  // loop without a scalar tail
+  index_t buf[RANK_SORT_MAX];
+  const size_t n8 = (n + 7) & ~size_t(7);
+  for (size_t k = 0; k < n; ++k) buf[k] = a[k];
+  for (size_t k = n; k < n8; ++k) buf[k] = std::numeric_limits<index_t>::max();
+  for (size_t k = 0; k < n; ++k) {
+    const index_t v = buf[k];
+    index_t rank = 0;
+    for (size_t m = 0; m < n8; ++m) rank += buf[m] < v;
+    a[rank] = v;
+  }
+}
+
+// An uninitialised int64 tensor of n elements. Large ones are put on transparent huge pages
+// where the OS offers them (Linux, THP "madvise" or "always"): the output is written once, and
+// first touches of 4 KiB pages (a fault each) cost as much as the writes themselves.
+at::Tensor empty_int64(int64_t n) {
+  const auto opts = at::TensorOptions().dtype(at::kLong);
+#if defined(__linux__)
+  constexpr size_t HUGE_PAGE = size_t(2) << 20;
+  const size_t bytes = static_cast<size_t>(n) * sizeof(int64_t);
+  if (bytes >= 2 * HUGE_PAGE) {
+    const size_t alloc = (bytes + HUGE_PAGE - 1) / HUGE_PAGE * HUGE_PAGE;
+    void* ptr = nullptr;
+    if (posix_memalign(&ptr, HUGE_PAGE, alloc) == 0) {
+      madvise(ptr, alloc, MADV_HUGEPAGE);   // a hint: without it, ordinary pages
+      return at::from_blob(ptr, {n}, [](void* p) { free(p); }, opts);
+    }
+  }
+#endif
+  return at::empty({n}, opts);
+}
+
+// Run body(b) for every block b in parallel (dynamic schedule); rethrow the first exception.
+template <typename F>
+void parallel_blocks(int64_t nblocks, const F& body) {
+  std::exception_ptr error;
+  bool failed = false;
+#pragma omp parallel for schedule(dynamic, 4)
+  for (int64_t b = 0; b < nblocks; ++b) {
+    if (failed) continue;
+    try {
+      body(b);
+    } catch (...) {
+#pragma omp critical
+      {
+        if (!failed) error = std::current_exception();
+        failed = true;
+      }
+    }
+  }
+  if (error) std::rethrow_exception(error);
+}
+
+template <typename scalar_t, typename index_t>
+std::tuple<at::Tensor, at::Tensor, int64_t> search(const at::Tensor& query_t,
+                                                   const at::Tensor& source_t, bool self_search,
+                                                   double r) {
+  const scalar_t* q = query_t.data_ptr<scalar_t>();
+  const scalar_t* s = self_search ? q : source_t.data_ptr<scalar_t>();
+  const int64_t nq = query_t.size(0);
+  const int64_t ns = self_search ? nq : source_t.size(0);
+  auto opts = at::TensorOptions().dtype(at::kLong);
+  auto empty = [&](int64_t status) {
+    return std::make_tuple(at::empty({0}, opts), at::empty({0}, opts), status);
+  };
+  // finiteness first (status 1: query, 2: source), as the other backends validate before
+  // looking at sizes
+  if (count_nonfinite(q, nq)) return empty(1);
+  if (!self_search && count_nonfinite(s, ns)) return empty(2);
+  if (nq == 0 || ns == 0) return empty(0);
+
+  // bounds of the sources (float64)
+  double lo[3], hi[3];
+  for (int a = 0; a < 3; ++a) {
+    lo[a] = std::numeric_limits<double>::infinity();
+    hi[a] = -lo[a];
+  }
+  for (int64_t k = 0; k < ns; ++k) {
+    for (int a = 0; a < 3; ++a) {
+      double v = static_cast<double>(s[3 * k + a]);
+      lo[a] = std::min(lo[a], v);
+      hi[a] = std::max(hi[a], v);
+    }
+  }
+  double max_abs = 0.0;
+  for (int a = 0; a < 3; ++a) max_abs = std::max({max_abs, std::fabs(lo[a]), std::fabs(hi[a])});
+  const double rp = padded_radius(r, std::numeric_limits<scalar_t>::epsilon(), max_abs);
+
+  Grid g;
+  double ext[3] = {hi[0] - lo[0], hi[1] - lo[1], hi[2] - lo[2]};
+  g.mj = static_cast<int>(std::max_element(ext, ext + 3) - ext);
+  g.ay = (g.mj + 1) % 3;
+  g.az = (g.mj + 2) % 3;
+  auto set_axis = [&](int a, double size, double reach) {
+    g.size[a] = size;
+    g.reach[a] = reach;
+    g.origin[a] = std::floor(lo[a] / size);
+    g.n[a] = static_cast<int64_t>(std::floor(hi[a] / size) - g.origin[a]) + 1;
+  };
+  set_axis(g.ay, rp / K, K);
+  set_axis(g.az, rp / K, K);
+  const double budget = 4.0 * static_cast<double>(ns) + 1048576.0;
+  g.dense = false;
+  for (int D = 8; D >= 1; D /= 2) {
+    set_axis(g.mj, rp / D, D);
+    if (static_cast<double>(g.n[0]) * g.n[1] * g.n[2] <= budget) {
+      g.dense = true;
+      break;
+    }
+  }
+  if (!g.dense) set_axis(g.mj, rp / K, K);
+
+  // sort the sources by cell
+  std::vector<index_t> order(ns);           // sorted position -> source index
+  Table<index_t> table;
+  const int64_t nx = g.n[g.mj], ny = g.n[g.ay];
+  if (g.dense) {
+    const int64_t ncells = g.n[0] * g.n[1] * g.n[2];
+    std::vector<int64_t> key(ns);
+#pragma omp parallel for schedule(static)
+    for (int64_t k = 0; k < ns; ++k) {
+      const scalar_t* p = s + 3 * k;
+      key[k] = (g.cell(p[g.az], g.az) * ny + g.cell(p[g.ay], g.ay)) * nx + g.cell(p[g.mj], g.mj);
+    }
+    table.start.assign(ncells + 1, 0);
+    for (int64_t k = 0; k < ns; ++k) ++table.start[key[k] + 1];
+    for (int64_t c = 0; c < ncells; ++c) table.start[c + 1] += table.start[c];
+    std::vector<index_t> next(table.start.begin(), table.start.end() - 1);
+    for (int64_t k = 0; k < ns; ++k) order[next[key[k]]++] = static_cast<index_t>(k);
+  } else {
+    std::vector<Key3> key(ns);
+#pragma omp parallel for schedule(static)
+    for (int64_t k = 0; k < ns; ++k) {
+      const scalar_t* p = s + 3 * k;
+      key[k] = Key3{g.cell(p[g.az], g.az), g.cell(p[g.ay], g.ay), g.cell(p[g.mj], g.mj)};
+    }
+    for (int64_t k = 0; k < ns; ++k) order[k] = static_cast<index_t>(k);
+    std::sort(order.begin(), order.end(), [&](index_t a, index_t b) {
+      return key[a] < key[b] || (key[a] == key[b] && a < b);
+    });
+    for (int64_t k = 0; k < ns; ++k) {
+      const Key3& c = key[order[k]];
+      if (table.cells.empty() || table.cells.back() != c) {
+        table.cells.push_back(c);
+        table.start.push_back(static_cast<index_t>(k));
+      }
+    }
+    table.start.push_back(static_cast<index_t>(ns));
+  }
+  // sorted source coordinates, one array per axis
+  // (padded by LANES zeros for the masked tail of a range), and the source index of each
+  std::vector<scalar_t> sx(ns + LANES, 0), sy(ns + LANES, 0), sz(ns + LANES, 0);
+  std::vector<index_t> sj(ns + LANES, 0);
+#pragma omp parallel for schedule(static)
+  for (int64_t k = 0; k < ns; ++k) {
+    const scalar_t* p = s + 3 * static_cast<int64_t>(order[k]);
+    sx[k] = p[0];
+    sy[k] = p[1];
+    sz[k] = p[2];
+    sj[k] = order[k];
+  }
+
+  // the queries in cell order (a self search: the sorted sources); a cross search leaves out
+  // queries out of reach of the bounding box
+  std::vector<index_t> qorder;
+  if (self_search) {
+    qorder = order;
+  } else {
+    std::vector<index_t> kept;
+    kept.reserve(nq);
+    for (int64_t k = 0; k < nq; ++k) {
+      bool near = true;
+      for (int a = 0; a < 3; ++a) {
+        double u = g.coord(static_cast<double>(q[3 * k + a]), a);
+        near = near && u >= -(g.reach[a] + 2.0) && u <= static_cast<double>(g.n[a]) + g.reach[a] + 2.0;
+      }
+      if (near) kept.push_back(static_cast<index_t>(k));
+    }
+    auto qkey = [&](index_t k) {
+      const scalar_t* p = q + 3 * static_cast<int64_t>(k);
+      return (g.cell(p[g.az], g.az) * ny + g.cell(p[g.ay], g.ay)) * nx + g.cell(p[g.mj], g.mj);
+    };
+    const int64_t nk = static_cast<int64_t>(kept.size());
+    if (g.dense && 4 * nk >= static_cast<int64_t>(table.start.size())) {   // counting sort
+      std::vector<index_t> next(table.start.size(), 0);
+      std::vector<int64_t> key(nk);
+      for (int64_t k = 0; k < nk; ++k) {
+        key[k] = qkey(kept[k]);
+        ++next[key[k] + 1];
+      }
+      for (size_t c = 1; c < next.size(); ++c) next[c] += next[c - 1];
+      qorder.resize(nk);
+      for (int64_t k = 0; k < nk; ++k) qorder[next[key[k]]++] = kept[k];
+    } else if (g.dense) {
+      std::vector<std::pair<int64_t, index_t>> kk(nk);
+      for (int64_t k = 0; k < nk; ++k) kk[k] = {qkey(kept[k]), kept[k]};
+      std::sort(kk.begin(), kk.end());
+      qorder.resize(nk);
+      for (int64_t k = 0; k < nk; ++k) qorder[k] = kk[k].second;
+    } else {
+      qorder = std::move(kept);
+    }
+  }
+
+  // scan: per block, the hits (original source indices) and the count of each query
+  const int64_t nrun = static_cast<int64_t>(qorder.size());
+  const int64_t nblocks = (nrun + BLOCK - 1) / BLOCK;
+  std::vector<std::vector<index_t>> hits(nblocks);
+  // one growing scratch buffer per thread; a finished block keeps an exact-size copy
+  std::vector<std::vector<index_t>> scratch(std::max(1, omp_get_max_threads()));
+  std::vector<index_t> counts(nrun);
+  const scalar_t r2 = static_cast<scalar_t>(r * r);   // as torch compares a tensor with a scalar
+  const int mj = g.mj, ay = g.ay, az = g.az;
+  // half-widths (major-axis cells) of the range to scan in a column at gap (a, b) (minor
+  // axes, in 1/Q columns, rounded down: conservative), -1 out of reach; no sqrt per column
+  constexpr int GB = K * Q + 1;
+  std::vector<double> width(GB * GB);
+  for (int a = 0; a < GB; ++a) {
+    for (int c = 0; c < GB; ++c) {
+      const double g2 = (double(a) * a + double(c) * c) / (double(Q) * Q);
+      width[a * GB + c] = g2 >= K * K ? -1.0 : g.reach[mj] / K * std::sqrt(K * K - g2) + SLACK;
+    }
+  }
+  parallel_blocks(nblocks, [&](int64_t b) {
+    std::vector<index_t>& out = scratch[std::min<size_t>(omp_get_thread_num(), scratch.size() - 1)];
+    if (out.size() < size_t(BLOCK) * 64) out.resize(size_t(BLOCK) * 64);
+    size_t used = 0;
+    const int64_t p_end = std::min(nrun, (b + 1) * BLOCK);
+    for (int64_t p = b * BLOCK; p < p_end; ++p) {
+      const int64_t qi = qorder[p];
+      const scalar_t* qp = q + 3 * qi;
+      const scalar_t qx = qp[0], qy = qp[1], qz = qp[2];
+      const index_t own = self_search ? static_cast<index_t>(p) : static_cast<index_t>(-1);
+      const size_t first_hit = used;
+      const double ux = g.coord(static_cast<double>(qp[mj]), mj);
+      const double uy = g.coord(static_cast<double>(qp[ay]), ay);
+      const double uz = g.coord(static_cast<double>(qp[az]), az);
+      const double fy0 = std::floor(uy), fz0 = std::floor(uz);
+      const int64_t iy = static_cast<int64_t>(fy0), iz = static_cast<int64_t>(fz0);
+      const double fy = uy - fy0, fz = uz - fz0;
+      int by[2 * K + 1], bz[2 * K + 1];   // gap to the column at offset d, in 1/Q columns
+      for (int d = -K; d <= K; ++d) {
+        by[d + K] = static_cast<int>(Q * (d > 0 ? d - fy : (d < 0 ? fy - d - 1 : 0.0)));
+        bz[d + K] = static_cast<int>(Q * (d > 0 ? d - fz : (d < 0 ? fz - d - 1 : 0.0)));
+      }
+      for (int dz = -K; dz <= K; ++dz) {
+        const int64_t cz = iz + dz;
+        if (cz < 0 || cz >= g.n[az]) continue;
+        const double* wrow = width.data() + std::min(bz[dz + K], GB - 1);
+        for (int dy = -K; dy <= K; ++dy) {
+          const int64_t cy = iy + dy;
+          if (cy < 0 || cy >= g.n[ay]) continue;
+          const double w = wrow[std::min(by[dy + K], GB - 1) * GB];
+          if (w < 0) continue;
+          // floor by truncation of a positive number (ux - w >= -(reach + 2) - w > -FLOOR_OFF)
+          const int64_t xl = std::max<int64_t>(
+              static_cast<int64_t>(ux - w + FLOOR_OFF) - static_cast<int64_t>(FLOOR_OFF), 0);
+          const int64_t xh = std::min<int64_t>(
+              static_cast<int64_t>(ux + w + FLOOR_OFF) - static_cast<int64_t>(FLOOR_OFF), nx - 1);
+          if (xl > xh) continue;
+          index_t s0, s1;
+          table.range(g, cy, cz, xl, xh, s0, s1);
+          // LANES candidates at a time, the tail masked (the arrays are padded by LANES):
+          // no data-dependent branch for the ~3-12 candidates of a typical column
+          for (index_t c0 = s0; c0 < s1; c0 += LANES) {
+            if (used + LANES > out.size()) out.resize(2 * out.size());
+            int keep[LANES];
+            for (int k = 0; k < LANES; ++k) {
+              const index_t c = c0 + k;
+              const scalar_t dx = qx - sx[c], dy_ = qy - sy[c], dz_ = qz - sz[c];
+              const scalar_t d2 = (dx * dx + dy_ * dy_) + dz_ * dz_;
+              keep[k] = (d2 < r2) & (c < s1) & (c != own);
+            }
+            index_t* dst = out.data();
+            for (int k = 0; k < LANES; ++k) {
+              dst[used] = sj[c0 + k];
+              used += keep[k];
+            }
+          }
+        }
+      }
+      sort_small(out.data() + first_hit, used - first_hit);
+      counts[p] = static_cast<index_t>(used - first_hit);
+    }
+    hits[b].assign(out.begin(), out.begin() + used);
+  });
+
+  // offsets by query index, then the int64 output
+  std::vector<int64_t> offset(nq + 1, 0);
+  for (int64_t p = 0; p < nrun; ++p) offset[static_cast<int64_t>(qorder[p]) + 1] = counts[p];
+  for (int64_t k = 0; k < nq; ++k) offset[k + 1] += offset[k];
+  const int64_t total = offset[nq];
+  at::Tensor out_i = empty_int64(total), out_j = empty_int64(total);
+  int64_t* oi = out_i.data_ptr<int64_t>();
+  int64_t* oj = out_j.data_ptr<int64_t>();
+  parallel_blocks(nblocks, [&](int64_t b) {
+    std::vector<index_t>& h = hits[b];
+    size_t k = 0;
+    const int64_t p_end = std::min(nrun, (b + 1) * BLOCK);
+    for (int64_t p = b * BLOCK; p < p_end; ++p) {
+      const int64_t i = qorder[p];
+      int64_t at = offset[i];
+      for (index_t c = 0; c < counts[p]; ++c, ++at, ++k) {
+        oi[at] = i;
+        oj[at] = h[k];
+      }
+    }
+    std::vector<index_t>().swap(h);
+  });
+  return std::make_tuple(out_i, out_j, int64_t(0));
+}
+
+}  // namespace
+
+// Pairs of query (N, 3) against source (M, 3), or query against itself when self_search.
+// Both contiguous float32 or float64 CPU tensors; r finite and > 0 (validated in Python).
+// Returns (i, j, status): status 0 ok, 1 non-finite query, 2 non-finite source (then empty).
+std::tuple<at::Tensor, at::Tensor, int64_t> radius_pairs(const at::Tensor& query,
+                                                         const at::Tensor& source,
+                                                         bool self_search, double r,
+                                                         bool wide_index) {
+  TORCH_CHECK(query.device().is_cpu() && query.is_contiguous() && query.dim() == 2 &&
+                  query.size(1) == 3, "native cell list: query must be a contiguous CPU (n, 3) tensor");
+  if (!self_search) {
+    TORCH_CHECK(source.device().is_cpu() && source.is_contiguous() && source.dim() == 2 &&
+                    source.size(1) == 3 && source.scalar_type() == query.scalar_type(),
+                "native cell list: source must be a contiguous CPU (m, 3) tensor of query's dtype");
+  }
+  if (query.scalar_type() == at::kFloat) {
+    return wide_index ? search<float, int64_t>(query, source, self_search, r)
+                      : search<float, int32_t>(query, source, self_search, r);
+  }
+  TORCH_CHECK(query.scalar_type() == at::kDouble, "native cell list: float32 or float64 only");
+  return wide_index ? search<double, int64_t>(query, source, self_search, r)
+                    : search<double, int32_t>(query, source, self_search, r);
+}
+
+PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
+  m.def("radius_pairs", &radius_pairs, "exact fixed-radius pairs, native cell list");
+}

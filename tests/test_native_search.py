@@ -1,0 +1,309 @@
+"""The native (C++ / OpenMP) neighbour search backend against the brute-force oracle.
+
+The pairs must be exactly those of the definition (tests/test_neighbours.py): bit for bit the
+brute force's, sorted by (i, j), int64, self search without i == j. The extension is built here
+if it is not cached yet (~30-60 s once per machine); a build failure fails the tests.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+
+import pytest
+import torch
+
+import nodes.search.native as native
+from nodes.errors import NodeError
+from nodes.neighbours import NeighbourSearch
+from nodes.search import BACKENDS, radius_pairs
+from nodes.search.brute import radius_pairs_brute
+from nodes.search.cell_list import _padded_radius
+from nodes.search.native import NativeUnavailableError, native_available, radius_pairs_native
+from tests.helpers import ctx, fluid_box, tank
+from tests.test_neighbours import assert_same, assert_sorted, lattice, random_points, shell_points
+
+
+@pytest.fixture(scope="module", autouse=True)
+def built():
+    ok, why = native_available()
+    assert ok, f"the native extension does not build: {why}"
+
+
+def both_widths(q, s, r):
+    """native with 32- and 64-bit indices inside; both must equal the brute force."""
+    want = radius_pairs_brute(q, s, r)
+    for wide in (False, True):
+        assert_same(radius_pairs_native(q, s, r, wide_index=wide), want)
+    return want
+
+
+def test_registered_backend():
+    assert "native" in BACKENDS
+    x = random_points(300, 0)
+    assert_same(radius_pairs(x, None, 0.7, backend="native"), radius_pairs_brute(x, None, 0.7))
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("n", [0, 1, 2, 500, 3000])
+def test_random_self(dtype, n):
+    x = random_points(n, n, scale=6.0, offset=-2.0).to(dtype)
+    for r in (0.3, 0.9):
+        got = radius_pairs_native(x, None, r)
+        assert_same(got, radius_pairs_brute(x, None, r))
+        if got[0].numel():
+            assert_sorted(*got)
+            assert bool((got[0] != got[1]).all())
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("n,m", [(0, 10), (10, 0), (1, 1), (2, 3000), (500, 700), (3000, 500)])
+def test_random_cross(dtype, n, m):
+    q = random_points(n, 1, scale=5.0, offset=-1.0).to(dtype)
+    s = random_points(m, 2, scale=4.0, offset=0.0).to(dtype)
+    for r in (0.25, 0.8):
+        both_widths(q, s, r)
+
+
+def test_clustered_points():
+    g = torch.Generator().manual_seed(3)
+    centres = torch.rand(6, 3, generator=g) * 8.0
+    blobs = [c + torch.randn(300, 3, generator=g) * 0.05 for c in centres]
+    x = torch.cat(blobs + [torch.rand(400, 3, generator=g) * 8.0])
+    x = x[torch.randperm(x.shape[0], generator=g)]
+    for r in (0.02, 0.1, 0.6):
+        both_widths(x, None, r)
+        both_widths(x[::7], x, r)
+
+
+@pytest.mark.parametrize("r", [0.5, 0.25, 0.1, 0.3])
+@pytest.mark.parametrize("factor", [1.0, 0.5, 0.125])
+def test_lattice_on_cell_boundaries(r, factor):
+    """Lattice spacing r, r/2, r/8: pairs at (about) exactly r, points on cell faces."""
+    x = lattice(6, r * factor, origin=(-1.0, 0.0, 2.0))
+    want = both_widths(x, None, r)
+    if r in (0.5, 0.25) and factor == 1.0:                 # exactly representable: none at all
+        assert want[0].numel() == 0
+    probe = x[::7] + torch.tensor([0.0, 0.0, r * factor * 0.5])
+    both_widths(probe, x, r)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_points_on_internal_cell_faces(dtype):
+    """Coordinates at exact multiples of the native cell sizes (r' wide, r'/8 ... r' long)."""
+    r = 0.2
+    rp = _padded_radius(r, dtype, 3.0)
+    k = torch.arange(-6, 7, dtype=torch.float64)
+    pts = torch.cat([
+        torch.stack(torch.meshgrid(k * rp, k * rp, k * rp / 8, indexing="ij"), -1).reshape(-1, 3),
+        torch.stack(torch.meshgrid(k * rp / 8, k * rp / 2, k * rp, indexing="ij"), -1).reshape(-1, 3),
+    ]).to(dtype)
+    both_widths(pts, None, r)
+    both_widths(pts[::5] + rp / 16, pts, r)
+
+
+@pytest.mark.parametrize("r", [0.3, 1.0])
+def test_pairs_just_inside_and_outside_radius(r):
+    centres, shell = shell_points(12, r, seed=int(r * 10))
+    want = both_widths(centres, shell, r)
+    assert want[0].numel() > 12 * 34 * 2
+    both_widths(shell, centres, r)
+    both_widths(torch.cat([centres, shell[::3]]), None, r)
+    c64, s64 = centres.double(), shell.double()
+    both_widths(c64, s64, r)
+
+
+def test_queries_far_away_and_huge_coordinates():
+    s = random_points(500, 60, scale=2.0, offset=1.0)                     # in [1, 3]^3
+    r = 0.4
+    lo, hi = s.min(0).values, s.max(0).values
+    near = []
+    for axis in range(3):
+        for side, ext in ((-1, lo), (1, hi)):
+            for gap in (0.1, 0.39, 0.399, 0.41, 1.0):
+                p = random_points(40, 61 + axis, scale=2.0, offset=1.0)
+                p[:, axis] = ext[axis] + side * gap
+                near.append(p)
+    near = torch.cat(near)
+    both_widths(near, s, r)
+    far = torch.tensor([[1e6, 2.0, 2.0], [2.0, -1e6, 2.0], [2.0, 2.0, 1e7], [-3e38, 3e38, 3e38],
+                        [3e38, 2.0, 2.0], [2.0, 2.0, -3.4e38], [-50.0, -50.0, -50.0]])
+    i, j = radius_pairs_native(far, s, r)
+    assert i.numel() == 0 and j.numel() == 0
+    both_widths(torch.cat([far, s[:5], far]), s, r)
+    far64 = torch.tensor([[1e300, 0.0, 0.0], [0.0, -1e300, 1e300], [2.0, 2.0, 2.0]], dtype=torch.float64)
+    both_widths(far64, s.double(), r)
+
+
+def test_huge_coordinate_range():
+    """Clusters 2e6 radii apart (the sparse, sorted-cells lookup) and points at +-3e38."""
+    parts = [random_points(300, s, scale=1.0, offset=o) for s, o in ((10, -1e5), (11, 0.0), (12, 1e5))]
+    parts.append(torch.tensor([[1e5, -1e5, 3e4], [-2e4, 7e4, -1e5]]))
+    x = torch.cat(parts)
+    for r in (0.1, 0.3):
+        both_widths(x, None, r)
+        both_widths(x[::5], x, r)
+        both_widths(x.double(), None, r)
+    far = torch.tensor([[3.0e38, -3.0e38, 0.0], [3.0e38, -3.0e38, 0.0], [-3.0e38, 1.0, 2.0]])
+    i, j = radius_pairs_native(far, None, 1.0)
+    assert i.tolist() == [0, 1] and j.tolist() == [1, 0]
+    big = torch.tensor([[1e300, 0.0, 0.0], [1e300, 0.0, 0.0], [-1e300, 5.0, 0.0]], dtype=torch.float64)
+    i, j = radius_pairs_native(big, None, 1.0)
+    assert i.tolist() == [0, 1] and j.tolist() == [1, 0]
+
+
+def test_elongated_boxes_coarser_cells():
+    """Sparse boxes whose dense table needs coarser cells along the major axis (or none)."""
+    g = torch.Generator().manual_seed(9)
+    for extent in ((3.0, 3.0, 30.0), (10.0, 10.0, 300.0), (1.0, 200.0, 1.0)):
+        x = torch.rand(400, 3, generator=g) * torch.tensor(extent)
+        for r in (0.1, 0.7):
+            both_widths(x, None, r)
+            both_widths(x[:60] + 0.05, x, r)
+
+
+def test_degenerate_sets():
+    one = torch.tensor([[0.5, -0.25, 3.0]])
+    e = torch.empty(0, 3)
+    for q, s in ((e, None), (e, one), (one, e), (one, None), (e, e)):
+        i, j = radius_pairs_native(q, s, 1.0)
+        assert i.dtype == torch.int64 and j.dtype == torch.int64 and i.numel() == j.numel() == 0
+    i, j = radius_pairs_native(one, one, 1.0)                    # cross search keeps i == j
+    assert i.tolist() == [0] and j.tolist() == [0]
+    tight = random_points(200, 5, scale=0.01, offset=0.3)        # all in one cell
+    assert radius_pairs_native(tight, None, 1.0)[0].numel() == 200 * 199
+    both_widths(tight, None, 1.0)
+    dup = random_points(6, 6, scale=2.0).repeat(25, 1)           # 25 copies of each point
+    dup = dup[torch.randperm(dup.shape[0], generator=torch.Generator().manual_seed(0))]
+    both_widths(dup, None, 0.05)
+    line = torch.zeros(300, 3)
+    line[:, 1] = torch.linspace(-3.0, 3.0, 300)
+    plane = random_points(400, 9, scale=3.0, offset=-1.5)
+    plane[:, 2] = -0.75
+    for x, r in ((line, 0.07), (plane, 0.2), (random_points(700, 8, scale=5.0, offset=-12.0), 0.6)):
+        both_widths(x, None, r)
+        both_widths(x[:50], x, r)
+
+
+def test_independent_of_threads_and_input_layout():
+    x = random_points(5000, 21, scale=5.0)
+    threads = torch.get_num_threads()
+    try:
+        torch.set_num_threads(1)
+        one = radius_pairs_native(x, None, 0.4)
+        torch.set_num_threads(2)
+        two = radius_pairs_native(x, None, 0.4)
+    finally:
+        torch.set_num_threads(threads)
+    assert torch.equal(one[0], two[0]) and torch.equal(one[1], two[1])
+    strided = torch.zeros(5000, 6)[:, ::2]                      # not contiguous
+    strided.copy_(x)
+    assert_same(radius_pairs_native(strided, None, 0.4), one)
+
+
+def test_bad_arguments():
+    x = random_points(10, 0)
+    for r in (0.0, -1.0, math.nan, math.inf):
+        with pytest.raises(ValueError, match="radius"):
+            radius_pairs(x, None, r, backend="native")
+    for bad in (math.nan, math.inf, -math.inf):
+        y = x.clone()
+        y[3, 1] = bad
+        with pytest.raises(ValueError, match="query has 1 particle"):
+            radius_pairs(y, None, 0.5, backend="native")
+        with pytest.raises(ValueError, match="source has 1 particle"):
+            radius_pairs(x, y, 0.5, backend="native")
+        with pytest.raises(ValueError, match="non-finite"):
+            radius_pairs(y[:0], y, 0.5, backend="native")
+    with pytest.raises(ValueError, match="shape"):
+        radius_pairs(x[:, :2], None, 0.5, backend="native")
+    with pytest.raises(ValueError, match="float64"):
+        radius_pairs(x, x.double(), 0.5, backend="native")
+    with pytest.raises(ValueError, match="floating"):
+        radius_pairs(x.long(), None, 0.5, backend="native")
+    with pytest.raises(NativeUnavailableError, match="use backend cell_list"):
+        radius_pairs(x.half(), None, 0.5, backend="native")
+
+
+def test_unavailable_is_one_clear_error(monkeypatch):
+    def fail():
+        raise RuntimeError("Error building extension 'sphgraph_native_cell_list': [1/2] c++ -MMD "
+                           "-O3 ...\nFAILED: native_cell_list.o\nnative_cell_list.cpp:12:3: error: "
+                           "'x' was not declared in this scope\nninja: build stopped")
+    monkeypatch.setattr(native, "_state", {})
+    monkeypatch.setattr(native, "_build", fail)
+    ok, why = native_available()
+    assert not ok and "\n" not in why
+    assert why == ("RuntimeError: Error building extension 'sphgraph_native_cell_list': "
+                   "native_cell_list.cpp:12:3: error: 'x' was not declared in this scope")
+    x = random_points(20, 0)
+    with pytest.raises(NativeUnavailableError) as e:
+        radius_pairs(x, None, 0.5, backend="native")
+    msg = str(e.value)
+    assert isinstance(e.value, ValueError) and "\n" not in msg
+    assert "native backend is unavailable" in msg and "use backend cell_list" in msg
+    node = NeighbourSearch("nb", NeighbourSearch.Params(backend="native"))
+    p = fluid_box((0.0, 0.0, 0.0), (0.05, 0.05, 0.05), 0.01)
+    with pytest.raises(NodeError, match="param 'backend'.*use backend cell_list"):
+        node.run(ctx(), p, None)
+
+
+def test_missing_compiler_is_reported(monkeypatch, tmp_path):
+    """A real build with a compiler that does not exist: a one-line reason, no traceback."""
+    monkeypatch.setattr(native, "_state", {})
+    monkeypatch.setattr(native, "EXTENSION_NAME", "sphgraph_native_cell_list_nocompiler")
+    monkeypatch.setenv("TORCH_EXTENSIONS_DIR", str(tmp_path))
+    monkeypatch.setenv("CXX", str(tmp_path / "no-such-c++"))
+    ok, why = native_available()
+    assert not ok and "no C++ compiler" in why and "\n" not in why
+
+
+def test_dam_break_step_same_pairs_as_cell_list():
+    """A moving, jittered dam break with walls: the neighbour node with backend native gives
+    the cell list's pairs (fluid-fluid and fluid-wall) at every step."""
+    p = fluid_box((0.0, 0.0, 0.0), (0.1, 0.1, 0.05), 0.01, velocity=(0.6, -0.2, 0.1), jitter=0.1)
+    b = tank(p, (0.0, 0.0, 0.0), (0.6, 0.4, 0.05))
+    nodes = {k: NeighbourSearch(k, NeighbourSearch.Params(backend=k, skin=0.0))
+             for k in ("native", "cell_list")}
+    g = torch.Generator().manual_seed(4)
+    x = p.x
+    for step in range(4):
+        got = {k: node.run(ctx(), p, b)["neighbours"] for k, node in nodes.items()}
+        a, c = got["native"], got["cell_list"]
+        assert a.i.numel() > 10 * p.n and a.bi.numel() > 0
+        for f in ("i", "j", "bi", "bj"):
+            assert torch.equal(getattr(a, f), getattr(c, f)), f
+        x = x + (torch.rand(x.shape, generator=g) - 0.5) * 0.004
+        p = replace(p, x=x)
+
+
+def test_bench_row():
+    from runtime.bench.neighbours import bench_size
+    rows = bench_size(3000, ("cell_list", "native"), torch.device("cpu"), 1, 0, 128)
+    row = next(r for r in rows if r["backend"] == "native")
+    assert row["status"] == "ok" and row["exact"] is True and row["pairs"] > 0
+    assert row["time_vs_cell_list"] > 0
+
+
+def test_auto_backend_is_native_on_the_cpu_and_cell_list_without_it(monkeypatch):
+    """The node's default backend: native when it builds (same pairs as cell_list), else
+    cell_list with one warning naming the node and the reason; never an error."""
+    assert NeighbourSearch.Params().backend == "auto"
+    p = fluid_box((0.0, 0.0, 0.0), (0.06, 0.05, 0.04), 0.01, jitter=0.1)
+    b = tank(p, (0.0, 0.0, 0.0), (0.2, 0.2, 0.2))
+    ref = NeighbourSearch("ref", NeighbourSearch.Params(backend="cell_list")).run(ctx(), p, b)
+    c = ctx()
+    auto = NeighbourSearch("nb", NeighbourSearch.Params())
+    got = auto.run(c, p, b)["neighbours"]
+    assert auto._backend == "native" and not c.warnings
+    for f in ("i", "j", "bi", "bj"):
+        assert torch.equal(getattr(got, f), getattr(ref["neighbours"], f)), f
+
+    monkeypatch.setattr(native, "_state", {"error": "RuntimeError: no C++ compiler"})
+    c = ctx()
+    fallback = NeighbourSearch("nb", NeighbourSearch.Params())
+    got = fallback.run(c, p, b)["neighbours"]
+    assert fallback._backend == "cell_list"
+    assert len(c.warnings) == 1 and "node 'nb'" in c.warnings[0] \
+        and "no C++ compiler" in c.warnings[0]
+    for f in ("i", "j", "bi", "bj"):
+        assert torch.equal(getattr(got, f), getattr(ref["neighbours"], f)), f
