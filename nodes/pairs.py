@@ -13,6 +13,9 @@ Performance notes (docs/performance.md has the measurements):
 * ``blocked_sum`` runs a pass block by block of rows, so that a block's temporaries stay in the
   cache (CPU) while each block's rows are summed exactly once: the results do not depend on the
   block size.
+* On the CPU ``pair_geometry`` and ``blocked_sum`` (for the bodies ``nodes.native_pairs``
+  registers) run fused C++ kernels instead: the same sums, 3-5x faster per step on 2 cores;
+  ``SPHGRAPH_NATIVE=0`` keeps the torch path.
 """
 from __future__ import annotations
 
@@ -42,7 +45,12 @@ def pair_geometry(xa: torch.Tensor, a: torch.Tensor, xb: torch.Tensor, b: torch.
     """dx = xa[a] - xb[b] (P, 3) and r = |dx| (P,). dx is stored axis by axis (a transposed
     (3, P) tensor seen as (P, 3): ``dx.t()`` is contiguous), which makes the per-pair arithmetic
     and the distances several times faster on the CPU than (P, 3) rows; the values are the same.
+    On the CPU the native kernel (``nodes.native_pairs``) computes both in one pass.
     """
+    if xa.device.type == "cpu" and _native_on():
+        out = _native().geometry(xa, a, xb, b)
+        if out is not None:
+            return out
     xat = xa.t().contiguous()                  # (3, N): per-axis rows, cheap gathers
     xbt = xat if xb is xa else _transposed(xb)
     dxt = gather_rows(xat, a)
@@ -160,7 +168,15 @@ def blocked_sum(index: torch.Tensor, n: int, body, pair_args, other_args, width:
     ``pair_args``: per-pair tensors, sliced along their last axis ((P,) or (K, P)) for each block;
     ``body`` returns the block's values, (p,) when ``width`` is None, else (width, p) (axis by
     axis); the result is (n,) or (n, width). With an index not declared sorted, one block
-    and index_add_. ``body`` goes through torch.compile when SPHGRAPH_COMPILE is set."""
+    and index_add_. ``body`` goes through torch.compile when SPHGRAPH_COMPILE is set.
+
+    On the CPU, with a sorted index and a body that has a native kernel (``nodes.native_pairs``),
+    one fused C++ loop over the rows computes the same sums (Adami's wall pressure also over its
+    unsorted index, in pair order); ``SPHGRAPH_NATIVE=0`` or ``SPHGRAPH_COMPILE``: never."""
+    if index.device.type == "cpu" and index.numel() and _native_on():
+        out = _native().row_sums(index, n, _offsets(index, n), body, pair_args, other_args)
+        if out is not None:
+            return out
     fn = _maybe_compiled(body)
     blocks = pair_blocks(index, n) if index.numel() else None
     ref = pair_args[0]
@@ -183,6 +199,17 @@ def blocked_sum(index: torch.Tensor, n: int, body, pair_args, other_args, width:
             for c in range(width):
                 out[c, k0:k1] = torch.segment_reduce(vals[c], "sum", offsets=loc, unsafe=True)
     return out if width is None else out.t().contiguous()
+
+
+def _native():
+    import nodes.native_pairs as native       # on first use (it needs no more than torch)
+    return native
+
+
+def _native_on() -> bool:
+    """The native kernels are on unless SPHGRAPH_NATIVE=0, or SPHGRAPH_COMPILE asks for the
+    compiled torch path."""
+    return _native().enabled() and not compile_enabled()
 
 
 # -- optional torch.compile of the per-block arithmetic ------------------------------------------

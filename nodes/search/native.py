@@ -23,23 +23,18 @@ the reason in one line.
 """
 from __future__ import annotations
 
-import os
-import re
-import shutil
-import sys
 import threading
 from pathlib import Path
 
 import torch
 
+from nodes.native_build import build_extension, one_line as _one_line
 from nodes.search import _check_finite, _check_inputs, _empty_pairs
 
 __all__ = ["NativeUnavailableError", "native_available", "radius_pairs_native"]
 
 SOURCE = Path(__file__).with_name("native_cell_list.cpp")
 EXTENSION_NAME = "sphgraph_native_cell_list"
-CFLAGS = ["-O3", "-fopenmp", "-ffp-contract=off", "-std=c++17"]
-LDFLAGS = ["-fopenmp"]
 
 _lock = threading.Lock()
 _state: dict = {}            # "module" once built, or "error" (the one-line reason)
@@ -50,58 +45,8 @@ class NativeUnavailableError(ValueError):
     machine, or the input is on another device or of another dtype than it supports."""
 
 
-_TELLING = re.compile(r"error:|not found|no such file|cannot|fatal|undefined", re.IGNORECASE)
-
-
-def _one_line(e: BaseException) -> str:
-    """The gist of a build error in one line: its head plus the most telling line of the
-    compiler output (torch's message starts with the whole command line)."""
-    lines = [ln.strip() for ln in str(e).strip().splitlines() if ln.strip()]
-    if not lines:
-        return type(e).__name__
-    head = lines[0] if len(lines) == 1 else lines[0].split(": [", 1)[0]
-    telling = next((ln for ln in lines[1:] if _TELLING.search(ln)), None)
-    text = f"{head}: {telling}" if telling else head
-    return f"{type(e).__name__}: {text[:400]}"
-
-
-def _ensure_ninja_on_path() -> None:
-    """torch's build runs ``ninja`` from PATH; the pip package puts it next to the interpreter,
-    which is not on PATH when a virtual environment's python is run without activating it."""
-    if shutil.which("ninja"):
-        return
-    dirs = [os.path.dirname(sys.executable)]
-    try:
-        import ninja  # the pip package
-        dirs.insert(0, getattr(ninja, "BIN_DIR", ""))
-    except ImportError:
-        pass
-    for d in dirs:
-        if d and os.path.exists(os.path.join(d, "ninja")):
-            os.environ["PATH"] = d + os.pathsep + os.environ.get("PATH", "")
-            return
-
-
 def _build():
-    from torch.utils import cpp_extension
-    _ensure_ninja_on_path()
-    compiler = os.environ.get("CXX", "c++")
-    if shutil.which(compiler) is None:
-        raise RuntimeError(f"no C++ compiler: {compiler!r} is not on PATH (install g++ or set CXX)")
-    if shutil.which("ninja") is None:
-        raise RuntimeError("ninja is not installed (pip install ninja)")
-    if not SOURCE.is_file():
-        raise FileNotFoundError(f"{SOURCE} is missing from the installed package")
-    try:
-        built = Path(cpp_extension._get_build_directory(EXTENSION_NAME, False)) / \
-            f"{EXTENSION_NAME}.so"
-    except Exception:           # a private helper: only decides whether to say something
-        built = None
-    if built is None or not built.exists():
-        print("sphgraph: compiling the native neighbour search (once per machine, about 30-60 s)",
-              file=sys.stderr, flush=True)
-    return cpp_extension.load(name=EXTENSION_NAME, sources=[str(SOURCE)], extra_cflags=CFLAGS,
-                              extra_ldflags=LDFLAGS, verbose=False)
+    return build_extension(EXTENSION_NAME, SOURCE, "native neighbour search")
 
 
 def _extension():

@@ -1,0 +1,317 @@
+// Fused CPU kernels of the SPH pair passes (nodes/native_pairs.py).
+//
+// Each kernel computes, for every receiving row k, the sum over its pairs p in
+// [offsets[k], offsets[k+1]) (pairs sorted by row, CSR offsets) of the value that the matching
+// torch body in nodes/density.py / nodes/forces.py computes for that pair, in one loop: no
+// per-pair temporaries. The per-pair arithmetic is written operation by operation in the
+// order of the torch body, and each row's pairs are summed in pair order from 0 (as
+// torch.segment_reduce does); built with -ffp-contract=off (no fused multiply-adds), so the
+// results match the torch path to the rounding of its own elementwise kernels. Rows are
+// independent and go to torch's OpenMP threads (at::parallel_for): the results do not depend
+// on the thread count.
+//
+// Scalar constants come as doubles (what Python computed) and are rounded once to the
+// tensor's dtype, as torch does with a Python scalar. An empty `self_index` tensor means "the
+// pair's receiving particle is the row" (the body's index tensor is the sorted index itself).
+
+#include <torch/extension.h>
+#include <ATen/Parallel.h>
+
+#include <algorithm>
+#include <atomic>
+#include <cmath>
+#include <cstdint>
+
+namespace {
+
+using at::Tensor;
+
+constexpr int64_t GRAIN = 64;   // rows per unit of parallel work
+
+template <typename T> inline T clamp_min(T x, T lo) { return x < lo ? lo : x; }  // NaN stays
+
+// Sum over each row's pairs of the W values `pair(k, p, v)` writes; out is (n, W).
+template <typename T, int W, typename F>
+Tensor row_sums(const Tensor& offsets, const Tensor& like, F pair) {
+  TORCH_CHECK(offsets.dtype() == torch::kInt64 && offsets.dim() == 1 && offsets.numel() >= 1,
+              "offsets: int64 (n + 1,)");
+  const int64_t n = offsets.numel() - 1;
+  Tensor out = W == 1 ? torch::empty({n}, like.options()) : torch::empty({n, W}, like.options());
+  const int64_t* off = offsets.data_ptr<int64_t>();
+  T* o = out.data_ptr<T>();
+  at::parallel_for(0, n, GRAIN, [&](int64_t k0, int64_t k1) {
+    for (int64_t k = k0; k < k1; ++k) {
+      T acc[W];
+      for (int c = 0; c < W; ++c) acc[c] = T(0);
+      for (int64_t p = off[k]; p < off[k + 1]; ++p) {
+        T v[W];
+        pair(k, p, v);
+        for (int c = 0; c < W; ++c) acc[c] = acc[c] + v[c];
+      }
+      for (int c = 0; c < W; ++c) o[k * W + c] = acc[c];
+    }
+  });
+  return out;
+}
+
+// Accessors: contiguous copies (no-ops for the usual contiguous inputs).
+template <typename T> struct Axes {   // (3, P) or (3, N) rows
+  Tensor t; const T* a0; const T* a1; const T* a2;
+  explicit Axes(const Tensor& x) : t(x.contiguous()) {
+    TORCH_CHECK(t.dim() == 2 && t.size(0) == 3, "expected (3, K) rows");
+    const int64_t k = t.size(1);
+    a0 = t.data_ptr<T>(); a1 = a0 + k; a2 = a1 + k;
+  }
+};
+template <typename T> struct Vec {
+  Tensor t; const T* d;
+  explicit Vec(const Tensor& x) : t(x.contiguous()), d(t.data_ptr<T>()) {}
+  T operator[](int64_t i) const { return d[i]; }
+};
+struct Idx {   // pair -> particle in [0, bound); empty: the row itself
+  Tensor t; const int64_t* d; uint64_t bound; mutable std::atomic<bool> bad{false};
+  Idx(const Tensor& x, int64_t n)
+      : t(x.contiguous()), d(t.numel() ? t.data_ptr<int64_t>() : nullptr), bound(n) {}
+  int64_t at(int64_t k, int64_t p) const {
+    if (!d) return k;
+    const int64_t q = d[p];
+    if (static_cast<uint64_t>(q) < bound) return q;
+    bad.store(true, std::memory_order_relaxed);
+    return 0;
+  }
+  void check() const { TORCH_CHECK(!bad.load(), "pair index out of range"); }
+};
+
+// spiky gradient scale: max(h - r, 0)^2 K / max(r, eps), K = -45 / (pi h^6)  (Mueller 2003, eq. 21)
+template <typename T> inline T spiky(T r, T h, T K, T eps) {
+  const T q = clamp_min(h - r, T(0));
+  return q * q * K / clamp_min(r, eps);
+}
+
+// m W_poly6: c max(h^2 - r^2, 0)^3, c = m 315 / (64 pi h^9) (density summation, Mueller 2003 eq. 3)
+Tensor poly6(Tensor offsets, Tensor r, double hh_, double c_) {
+  return AT_DISPATCH_FLOATING_TYPES(r.scalar_type(), "poly6", [&] {
+    using T = scalar_t;
+    const T hh = hh_, c = c_;
+    Vec<T> R(r);
+    return row_sums<T, 1>(offsets, r, [&](int64_t, int64_t p, T* v) {
+      const T d = clamp_min(hh - R[p] * R[p], T(0));
+      v[0] = d * d * d * c;
+    });
+  });
+}
+
+// psi_b W_poly6 (Akinci 2012, eq. 6)
+Tensor wall_poly6(Tensor offsets, Tensor r, Tensor bj, Tensor psi, double hh_, double c_) {
+  return AT_DISPATCH_FLOATING_TYPES(r.scalar_type(), "wall_poly6", [&] {
+    using T = scalar_t;
+    const T hh = hh_, c = c_;
+    Vec<T> R(r), PSI(psi);
+    Idx J(bj, psi.numel());
+    Tensor out = row_sums<T, 1>(offsets, r, [&](int64_t k, int64_t p, T* v) {
+      const T d = clamp_min(hh - R[p] * R[p], T(0));
+      v[0] = d * d * d * PSI[J.at(k, p)] * c;
+    });
+    J.check();
+    return out;
+  });
+}
+
+// c (dpi_i + dpi_j) gradW_spiky(dx_ij), c = -m (Monaghan 1992, eq. 3.3)
+Tensor pressure(Tensor offsets, Tensor dxt, Tensor r, Tensor i, Tensor j, Tensor dpi,
+                double h_, double K_, double eps_, double c_) {
+  return AT_DISPATCH_FLOATING_TYPES(r.scalar_type(), "pressure", [&] {
+    using T = scalar_t;
+    const T h = h_, K = K_, eps = eps_, c = c_;
+    Axes<T> D(dxt);
+    Vec<T> R(r), DPI(dpi);
+    Idx I(i, dpi.numel()), J(j, dpi.numel());
+    Tensor out = row_sums<T, 3>(offsets, r, [&](int64_t k, int64_t p, T* v) {
+      const T coef = (DPI[I.at(k, p)] + DPI[J.at(k, p)]) * spiky(R[p], h, K, eps) * c;
+      v[0] = D.a0[p] * coef; v[1] = D.a1[p] * coef; v[2] = D.a2[p] * coef;
+    });
+    I.check(); J.check();
+    return out;
+  });
+}
+
+// -psi_b (dpi_i + pb_b inv) gradW_spiky(dx_ib): Akinci 2012 eq. 9 (pb empty), or with Adami's
+// wall pressure (Adami, Hu & Adams 2012)
+Tensor pressure_wall(Tensor offsets, Tensor dxt, Tensor r, Tensor bi, Tensor bj, Tensor dpi,
+                     Tensor psi, Tensor pb, double inv_, double h_, double K_, double eps_) {
+  return AT_DISPATCH_FLOATING_TYPES(r.scalar_type(), "pressure_wall", [&] {
+    using T = scalar_t;
+    const T h = h_, K = K_, eps = eps_, inv = inv_;
+    const bool adami = pb.numel() > 0;
+    Axes<T> D(dxt);
+    Vec<T> R(r), DPI(dpi), PSI(psi), PB(adami ? pb : r);
+    Idx I(bi, dpi.numel()), J(bj, psi.numel());
+    TORCH_CHECK(!adami || pb.numel() == psi.numel(), "pb and psi differ in length");
+    Tensor out = row_sums<T, 3>(offsets, r, [&](int64_t k, int64_t p, T* v) {
+      const int64_t b = J.at(k, p);
+      T dp = DPI[I.at(k, p)];
+      if (adami) dp = dp + PB[b] * inv;
+      const T coef = -(dp * PSI[b] * spiky(R[p], h, K, eps));
+      v[0] = D.a0[p] * coef; v[1] = D.a1[p] * coef; v[2] = D.a2[p] * coef;
+    });
+    I.check(); J.check();
+    return out;
+  });
+}
+
+// (p_f W_bf - rho_f (a_f . dx_fb) W_bf, W_bf): numerator and weight of Adami's wall pressure
+// (Adami, Hu & Adams 2012, eq. 27), rows: wall samples, W: poly6 with c = 315 / (64 pi h^9)
+Tensor wall_pressure(Tensor offsets, Tensor dxt, Tensor r, Tensor bi, Tensor pres, Tensor rho,
+                     Tensor at, double hh_, double c_) {
+  return AT_DISPATCH_FLOATING_TYPES(r.scalar_type(), "wall_pressure", [&] {
+    using T = scalar_t;
+    const T hh = hh_, c = c_;
+    Axes<T> D(dxt), A(at);
+    Vec<T> R(r), P(pres), RHO(rho);
+    Idx I(bi, std::min({pres.numel(), rho.numel(), at.size(1)}));
+    Tensor out = row_sums<T, 2>(offsets, r, [&](int64_t k, int64_t p, T* v) {
+      const int64_t f = I.at(k, p);
+      const T d = clamp_min(hh - R[p] * R[p], T(0));
+      const T w = d * d * d * c;
+      const T head = (A.a0[f] * D.a0[p] + A.a1[f] * D.a1[p] + A.a2[f] * D.a2[p]) * RHO[f];
+      v[0] = (P[f] - head) * w;
+      v[1] = w;
+    });
+    I.check();
+    return out;
+  });
+}
+
+// The same sums over pairs in any order (the fluid-wall pairs are sorted by fluid particle, not
+// by wall sample): one serial pass in pair order, accumulating into out[bj] as index_add_ does.
+Tensor wall_pressure_scatter(Tensor dxt, Tensor r, Tensor bi, Tensor bj, Tensor pres, Tensor rho,
+                             Tensor at, int64_t m, double hh_, double c_) {
+  return AT_DISPATCH_FLOATING_TYPES(r.scalar_type(), "wall_pressure_scatter", [&] {
+    using T = scalar_t;
+    const T hh = hh_, c = c_;
+    Axes<T> D(dxt), A(at);
+    Vec<T> R(r), P(pres), RHO(rho);
+    Idx I(bi, std::min({pres.numel(), rho.numel(), at.size(1)})), B(bj, m);
+    Tensor out = torch::zeros({m, 2}, r.options());
+    T* o = out.data_ptr<T>();
+    const int64_t np = r.numel();
+    for (int64_t p = 0; p < np; ++p) {
+      const int64_t f = I.at(0, p), b = B.at(0, p);
+      const T d = clamp_min(hh - R[p] * R[p], T(0));
+      const T w = d * d * d * c;
+      const T head = (A.a0[f] * D.a0[p] + A.a1[f] * D.a1[p] + A.a2[f] * D.a2[p]) * RHO[f];
+      o[2 * b] = o[2 * b] + (P[f] - head) * w;
+      o[2 * b + 1] = o[2 * b + 1] + w;
+    }
+    I.check(); B.check();
+    return out;
+  });
+}
+
+// c / rho_j (v_ij . x_ij) / (r^2 + 0.01 h^2) gradW_spiky, c = 10 nu m (Monaghan 2005, eq. 6.9)
+Tensor artificial(Tensor offsets, Tensor dxt, Tensor r, Tensor i, Tensor j, Tensor vt,
+                  Tensor rho, double h_, double K_, double eps_, double hh01_, double c_) {
+  return AT_DISPATCH_FLOATING_TYPES(r.scalar_type(), "artificial", [&] {
+    using T = scalar_t;
+    const T h = h_, K = K_, eps = eps_, hh01 = hh01_, c = c_;
+    Axes<T> D(dxt), V(vt);
+    Vec<T> R(r), RHO(rho);
+    Idx I(i, vt.size(1)), J(j, std::min(vt.size(1), rho.numel()));
+    Tensor out = row_sums<T, 3>(offsets, r, [&](int64_t k, int64_t p, T* v) {
+      const int64_t a = I.at(k, p), b = J.at(k, p);
+      const T rp = R[p];
+      const T vdotx = (V.a0[a] - V.a0[b]) * D.a0[p] + (V.a1[a] - V.a1[b]) * D.a1[p]
+                      + (V.a2[a] - V.a2[b]) * D.a2[p];
+      const T coef = vdotx * spiky(rp, h, K, eps) / (RHO[b] * (rp * rp + hh01)) * c;
+      v[0] = D.a0[p] * coef; v[1] = D.a1[p] * coef; v[2] = D.a2[p] * coef;
+    });
+    I.check(); J.check();
+    return out;
+  });
+}
+
+// psi_b c (v_i . x_ib) / (r^2 + 0.01 h^2) gradW_spiky, c = 10 nu_b / rho0 (its wall term)
+Tensor artificial_wall(Tensor offsets, Tensor dxt, Tensor r, Tensor bi, Tensor bj, Tensor vt,
+                       Tensor psi, double h_, double K_, double eps_, double hh01_, double c_) {
+  return AT_DISPATCH_FLOATING_TYPES(r.scalar_type(), "artificial_wall", [&] {
+    using T = scalar_t;
+    const T h = h_, K = K_, eps = eps_, hh01 = hh01_, c = c_;
+    Axes<T> D(dxt), V(vt);
+    Vec<T> R(r), PSI(psi);
+    Idx I(bi, vt.size(1)), J(bj, psi.numel());
+    Tensor out = row_sums<T, 3>(offsets, r, [&](int64_t k, int64_t p, T* v) {
+      const int64_t a = I.at(k, p);
+      const T rp = R[p];
+      const T vdotx = V.a0[a] * D.a0[p] + V.a1[a] * D.a1[p] + V.a2[a] * D.a2[p];
+      const T coef = PSI[J.at(k, p)] * vdotx / (rp * rp + hh01) * spiky(rp, h, K, eps) * c;
+      v[0] = D.a0[p] * coef; v[1] = D.a1[p] * coef; v[2] = D.a2[p] * coef;
+    });
+    I.check(); J.check();
+    return out;
+  });
+}
+
+// m / rho_j lap W_visc(r) (v_j - v_i), c = m 45 / (pi h^6) (Mueller 2003, eq. 14)
+Tensor laplacian(Tensor offsets, Tensor r, Tensor i, Tensor j, Tensor vt, Tensor rho, double h_,
+                 double c_) {
+  return AT_DISPATCH_FLOATING_TYPES(r.scalar_type(), "laplacian", [&] {
+    using T = scalar_t;
+    const T h = h_, c = c_;
+    Axes<T> V(vt);
+    Vec<T> R(r), RHO(rho);
+    Idx I(i, vt.size(1)), J(j, std::min(vt.size(1), rho.numel()));
+    Tensor out = row_sums<T, 3>(offsets, r, [&](int64_t k, int64_t p, T* v) {
+      const int64_t a = I.at(k, p), b = J.at(k, p);
+      const T w = clamp_min(h - R[p], T(0)) * c / RHO[b];
+      v[0] = (V.a0[b] - V.a0[a]) * w; v[1] = (V.a1[b] - V.a1[a]) * w;
+      v[2] = (V.a2[b] - V.a2[a]) * w;
+    });
+    I.check(); J.check();
+    return out;
+  });
+}
+
+// dx = xa[a] - xb[b] stored as (3, P) rows, r = sqrt((dx^2 + dy^2) + dz^2)
+std::vector<Tensor> geometry(Tensor xa, Tensor a, Tensor xb, Tensor b) {
+  TORCH_CHECK(xa.dim() == 2 && xa.size(1) == 3 && xb.dim() == 2 && xb.size(1) == 3,
+              "positions: (N, 3)");
+  TORCH_CHECK(a.numel() == b.numel(), "index lengths differ");
+  const int64_t P = a.numel();
+  Tensor dxt = torch::empty({3, P}, xa.options());
+  Tensor r = torch::empty({P}, xa.options());
+  AT_DISPATCH_FLOATING_TYPES(xa.scalar_type(), "geometry", [&] {
+    using T = scalar_t;
+    Vec<T> XA(xa), XB(xb);
+    Idx A(a, xa.size(0)), B(b, xb.size(0));
+    T* d0 = dxt.data_ptr<T>();
+    T* d1 = d0 + P;
+    T* d2 = d1 + P;
+    T* rr = r.data_ptr<T>();
+    at::parallel_for(0, P, 4096, [&](int64_t p0, int64_t p1) {
+      for (int64_t p = p0; p < p1; ++p) {
+        const T* u = XA.d + 3 * A.at(0, p);
+        const T* w = XB.d + 3 * B.at(0, p);
+        const T x = u[0] - w[0], y = u[1] - w[1], z = u[2] - w[2];
+        d0[p] = x; d1[p] = y; d2[p] = z;
+        rr[p] = std::sqrt(x * x + y * y + z * z);
+      }
+    });
+    A.check(); B.check();
+  });
+  return {dxt, r};
+}
+
+}  // namespace
+
+PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
+  m.def("poly6", &poly6);
+  m.def("wall_poly6", &wall_poly6);
+  m.def("pressure", &pressure);
+  m.def("pressure_wall", &pressure_wall);
+  m.def("wall_pressure", &wall_pressure);
+  m.def("wall_pressure_scatter", &wall_pressure_scatter);
+  m.def("artificial", &artificial);
+  m.def("artificial_wall", &artificial_wall);
+  m.def("laplacian", &laplacian);
+  m.def("geometry", &geometry);
+}

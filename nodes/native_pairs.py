@@ -1,0 +1,190 @@
+"""Native CPU fast path of the pair passes: fused C++ kernels of the blocked pair sums.
+
+``nodes.pairs.blocked_sum(index, n, body, pair_args, other_args, width)`` sums a small torch
+``body`` over the pairs of an index sorted by receiving particle. For the bodies registered
+here (``kernels()``: density, pressure with both wall terms, Adami's wall pressure, artificial
+and Laplacian viscosity) a C++ kernel in ``native_pairs.cpp`` computes each row's sum directly,
+one loop over the CSR rows (``nodes.pairs._offsets``) on torch's OpenMP threads, without
+per-pair temporaries; ``pair_geometry`` gets a fused gather + distance. The per-pair arithmetic
+follows the torch body operation by operation and each row is summed in pair order, built
+without fused multiply-adds: the sums are the torch path's bit for bit (tests/test_native_pairs.py,
+float32 and float64). Adami's wall pressure, summed over wall samples that the fluid-wall pairs
+are not sorted by, runs one serial pass in pair order (index_add_'s order, bit for bit too). The
+distances are the correctly rounded sqrt((dx^2 + dy^2) + dz^2), the search's own sum: within
+2 ulp of torch's (its addcmul fuses, its AVX-512 sqrt is not correctly rounded).
+
+Used when the extension builds, the tensors are float32/float64 on the CPU, the index is
+declared sorted (``mark_sorted``), ``SPHGRAPH_NATIVE`` is not ``0`` and ``SPHGRAPH_COMPILE`` is not
+set; anything else runs the torch path unchanged. The extension is compiled at first use by
+``torch.utils.cpp_extension.load`` (a C++ compiler and ``ninja``; cached in torch's extensions
+directory), as the native neighbour search is (``nodes.search.native``); a failure warns once,
+in one line, and the torch path runs from then on.
+"""
+from __future__ import annotations
+
+import math
+import os
+import threading
+import warnings
+from pathlib import Path
+
+import torch
+
+from nodes.native_build import build_extension, one_line as _one_line
+
+SOURCE = Path(__file__).with_name("native_pairs.cpp")
+EXTENSION_NAME = "sphgraph_native_pairs"
+
+_lock = threading.Lock()
+_state: dict = {}            # "module" once built, or "error" (the one-line reason)
+
+
+def enabled() -> bool:
+    """False when ``SPHGRAPH_NATIVE=0`` (or false/no/off): the torch path everywhere."""
+    return os.environ.get("SPHGRAPH_NATIVE", "").strip().lower() not in ("0", "false", "no", "off")
+
+
+def _build():
+    return build_extension(EXTENSION_NAME, SOURCE, "native pair kernels")
+
+
+def extension():
+    """The compiled module (built on first use), or None when it cannot be built: then one
+    warning, once, and None from then on."""
+    if "module" not in _state and "error" not in _state:
+        with _lock:
+            if "module" not in _state and "error" not in _state:
+                try:
+                    _state["module"] = _build()
+                except Exception as e:          # missing compiler / ninja, compile error, ...
+                    _state["error"] = _one_line(e)
+                    # one line on stderr: no source line under it (line 0 of the .cpp)
+                    warnings.warn_explicit(f"sphgraph: native pair kernels unavailable, using "
+                                           f"the torch path ({_state['error']})", RuntimeWarning,
+                                           str(SOURCE), 0, module=__name__)
+    return _state.get("module")
+
+
+def _usable(tensors) -> bool:
+    """Every tensor on the CPU, the floats all float32 or all float64, the others int64."""
+    dtypes = set()
+    for t in tensors:
+        if t.device.type != "cpu" or not (t.is_floating_point() or t.dtype == torch.int64):
+            return False
+        if t.is_floating_point():
+            dtypes.add(t.dtype)
+    return len(dtypes) == 1 and dtypes <= {torch.float32, torch.float64}
+
+
+def _self(t: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
+    """A pair's receiving index that is the sorted index itself: empty (the kernel uses the
+    row, one array read less)."""
+    return t[:0] if t is index else t
+
+
+def _spiky_consts(h: float):
+    """The constants of ``nodes.forces._spiky``, computed as it does."""
+    return h, -45.0 / (math.pi * h ** 6), 1e-12 * h
+
+
+# Each wrapper takes (ext, offsets, index, *pair_args, *other_args) as the body gets them.
+
+def _poly6(ext, off, index, r, h, c):
+    return ext.poly6(off, r, h * h, c)
+
+
+def _wall_poly6(ext, off, index, r, bj, psi, h, c):
+    return ext.wall_poly6(off, r, bj, psi, h * h, c)
+
+
+def _pressure(ext, off, index, dxt, r, i, j, dpi, h, c):
+    return ext.pressure(off, dxt, r, _self(i, index), j, dpi, *_spiky_consts(h), c)
+
+
+def _pressure_wall(ext, off, index, dxt, r, bi, bj, dpi, psi, h):
+    return ext.pressure_wall(off, dxt, r, _self(bi, index), bj, dpi, psi, r[:0], 0.0,
+                             *_spiky_consts(h))
+
+
+def _pressure_wall_adami(ext, off, index, dxt, r, bi, bj, dpi, psi, pb, h, inv_rho0_sq):
+    return ext.pressure_wall(off, dxt, r, _self(bi, index), bj, dpi, psi, pb, inv_rho0_sq,
+                             *_spiky_consts(h))
+
+
+def _wall_pressure(ext, off, index, dxt, r, bi, pressure, rho, at, h, c, n):
+    if off is None:      # index (the wall samples) not sorted: one pass in pair order
+        return ext.wall_pressure_scatter(dxt, r, bi, index, pressure, rho, at, n, h * h, c)
+    return ext.wall_pressure(off, dxt, r, _self(bi, index), pressure, rho, at, h * h, c)
+
+
+def _artificial(ext, off, index, dxt, r, i, j, vt, rho, h, c):
+    return ext.artificial(off, dxt, r, _self(i, index), j, vt, rho, *_spiky_consts(h),
+                          0.01 * h * h, c)
+
+
+def _artificial_wall(ext, off, index, dxt, r, bi, bj, vt, psi, h, c):
+    return ext.artificial_wall(off, dxt, r, _self(bi, index), bj, vt, psi, *_spiky_consts(h),
+                               0.01 * h * h, c)
+
+
+def _laplacian(ext, off, index, r, i, j, vt, rho, h, c):
+    return ext.laplacian(off, r, _self(i, index), j, vt, rho, h, c)
+
+
+_SCATTER = {_wall_pressure}   # kernels that also take an index not sorted (and n)
+_KERNELS: dict | None = None
+
+
+def kernels() -> dict:
+    """body function -> native wrapper (built on first use: the bodies' modules import
+    nodes.pairs, which imports this one lazily)."""
+    global _KERNELS
+    if _KERNELS is None:
+        from nodes import density, forces
+        _KERNELS = {
+            density._poly6_body: _poly6,
+            density._wall_poly6_body: _wall_poly6,
+            forces._pressure_body: _pressure,
+            forces._pressure_wall_body: _pressure_wall,
+            forces._pressure_wall_adami_body: _pressure_wall_adami,
+            forces._wall_pressure_body: _wall_pressure,
+            forces._artificial_body: _artificial,
+            forces._artificial_wall_body: _artificial_wall,
+            forces._laplacian_body: _laplacian,
+        }
+    return _KERNELS
+
+
+def row_sums(index: torch.Tensor, n: int, offsets: torch.Tensor | None, body, pair_args,
+             other_args):
+    """The native ``blocked_sum`` of ``body``: (n,) or (n, width), or None when this call is
+    not for the native path (no kernel for the body, no extension, another device or dtype).
+    ``offsets``: the sorted index's row offsets, or None for an index not declared sorted
+    (native only for the kernels in _SCATTER)."""
+    kernel = kernels().get(body)
+    if kernel is None or (offsets is None and kernel not in _SCATTER):
+        return None
+    if kernel in _SCATTER:
+        other_args = (*other_args, n)
+    tensors = [t for t in (index, *pair_args, *other_args) if isinstance(t, torch.Tensor)]
+    if offsets is not None:
+        tensors.append(offsets)
+    if not _usable(tensors) or index.dim() != 1 \
+            or any(a.shape[-1] != index.numel() for a in pair_args):
+        return None
+    ext = extension()
+    if ext is None:
+        return None
+    return kernel(ext, offsets, index, *pair_args, *other_args)
+
+
+def geometry(xa: torch.Tensor, a: torch.Tensor, xb: torch.Tensor, b: torch.Tensor):
+    """Native ``pair_geometry``: (dx as a (P, 3) view of (3, P) rows, r), or None."""
+    if not _usable((xa, a, xb, b)) or xa.dim() != 2 or xb.dim() != 2 or a.shape != b.shape \
+            or a.dim() != 1:
+        return None
+    ext = extension()
+    if ext is None:
+        return None
+    dxt, r = ext.geometry(xa.contiguous(), a, xb.contiguous(), b)
+    return dxt.t(), r

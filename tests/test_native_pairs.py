@@ -1,0 +1,255 @@
+"""The native pair kernels (nodes/native_pairs.py, .cpp) against the torch bodies they replace.
+
+* every registered body on random pair sets (empty rows, walls), float32 and float64: the same
+  sums bit for bit, with the receiving index passed as the sorted index itself or as a copy;
+  Adami's wall pressure also over its unsorted wall-sample index;
+* pair_geometry: dx bit for bit; r bit for bit the correctly rounded sqrt((dx^2 + dy^2) + dz^2)
+  of the search, within 2 ulp of torch's (its addcmul fuses multiply-adds, its AVX-512 sqrt is
+  not correctly rounded);
+* a small dam break, 300 steps, SPHGRAPH_NATIVE=1 against 0: the same particles to float32
+  tolerance;
+* SPHGRAPH_NATIVE=0 never calls the native code; a failed build warns once, in one line, and
+  the torch path runs.
+"""
+from __future__ import annotations
+
+import math
+import warnings
+
+import numpy as np
+import pytest
+import torch
+
+import nodes.native_pairs as native
+import nodes.pairs as pairs
+from nodes import density, forces
+from nodes.search import radius_pairs
+from tests.helpers import ctx
+from tests.test_performance_paths import advance, scene, search, wcsph_accel  # noqa: F401
+
+DTYPES = [torch.float32, torch.float64]
+
+
+@pytest.fixture(scope="module")
+def ext():
+    module = native.extension()
+    assert module is not None, f"the native pair kernels do not build: {native._state.get('error')}"
+    return module
+
+
+def torch_path(monkeypatch, fn, *args):
+    with monkeypatch.context() as m:
+        m.setenv("SPHGRAPH_NATIVE", "0")
+        return fn(*args)
+
+
+def native_path(monkeypatch, fn, *args):
+    """fn(*args) with the native path on, checking that it ran natively."""
+    calls = []
+    real = native.row_sums
+
+    def spy(*a):
+        out = real(*a)
+        calls.append(out is not None)
+        return out
+    with monkeypatch.context() as m:
+        m.setenv("SPHGRAPH_NATIVE", "1")
+        m.setattr(native, "row_sums", spy)
+        out = fn(*args)
+    assert calls and all(calls), "the native path did not run"
+    return out
+
+
+def random_pairs(dtype, seed=0, n=700, m=300, h=0.05):
+    """Particles in a box with a cluster of wall samples; pairs within 1.1 h (a Verlet list:
+    some pairs beyond h), sorted by fluid particle; a few particles with no neighbours."""
+    g = torch.Generator().manual_seed(seed)
+    x = torch.rand(n, 3, generator=g, dtype=dtype) * 0.25
+    x[:5] += 10.0                                         # isolated: empty rows
+    xb = torch.rand(m, 3, generator=g, dtype=dtype) * torch.tensor([0.25, 0.02, 0.25], dtype=dtype)
+    i, j = radius_pairs(x, None, 1.1 * h)
+    bi, bj = radius_pairs(x, xb, 1.1 * h)
+    pairs.mark_sorted(i, n)
+    pairs.mark_sorted(bi, n)
+    with torch.no_grad():
+        dx, r = torch_geometry(x, i, x, j)
+        bdx, br = torch_geometry(x, bi, xb, bj)
+
+    def f(*shape, lo=0.0, scale=1.0):
+        return lo + scale * torch.rand(*shape, generator=g, dtype=dtype)
+    return dict(n=n, m=m, h=h, i=i, j=j, bi=bi, bj=bj, dxt=dx.t(), r=r, bdxt=bdx.t(), br=br,
+                vt=f(3, n, lo=-1.0, scale=2.0), rho=f(n, lo=990.0, scale=20.0),
+                dpi=f(n, scale=1e-3), psi=f(m, scale=0.1), pb=f(m, scale=100.0),
+                at=f(3, n, lo=-10.0, scale=20.0), pressure=f(n, scale=100.0))
+
+
+def torch_geometry(xa, a, xb, b):
+    import os
+    old = os.environ.get("SPHGRAPH_NATIVE")
+    os.environ["SPHGRAPH_NATIVE"] = "0"
+    try:
+        return pairs.pair_geometry(xa, a, xb, b)
+    finally:
+        if old is None:
+            del os.environ["SPHGRAPH_NATIVE"]
+        else:
+            os.environ["SPHGRAPH_NATIVE"] = old
+
+
+def passes(d, self_index=True):
+    """(name, index, n, body, pair_args, other_args, width) of every registered body."""
+    h, c9 = d["h"], 315.0 / (64.0 * math.pi * d["h"] ** 9)
+    i, bi = (d["i"], d["bi"]) if self_index else (d["i"].clone(), d["bi"].clone())
+    fl, wl = (d["dxt"], d["r"], i, d["j"]), (d["bdxt"], d["br"], bi, d["bj"])
+    return [
+        ("poly6", d["i"], d["n"], density._poly6_body, (d["r"],), (h, 0.02 * c9), None),
+        ("wall_poly6", d["bi"], d["n"], density._wall_poly6_body, (d["br"], d["bj"]),
+         (d["psi"], h, c9), None),
+        ("pressure", d["i"], d["n"], forces._pressure_body, fl, (d["dpi"], h, -0.02), 3),
+        ("pressure_wall", d["bi"], d["n"], forces._pressure_wall_body, wl,
+         (d["dpi"], d["psi"], h), 3),
+        ("pressure_wall_adami", d["bi"], d["n"], forces._pressure_wall_adami_body, wl,
+         (d["dpi"], d["psi"], d["pb"], h, 1e-6), 3),
+        ("artificial", d["i"], d["n"], forces._artificial_body, fl,
+         (d["vt"], d["rho"], h, 2e-5), 3),
+        ("artificial_wall", d["bi"], d["n"], forces._artificial_wall_body, wl,
+         (d["vt"], d["psi"], h, 2e-7), 3),
+        ("laplacian", d["i"], d["n"], forces._laplacian_body, (d["r"], i, d["j"]),
+         (d["vt"], d["rho"], h, 0.7), 3),
+    ]
+
+
+def test_every_body_is_registered():
+    bodies = {f for mod in (density, forces) for name, f in vars(mod).items()
+              if name.endswith("_body") and callable(f)}
+    assert bodies == set(native.kernels())
+
+
+@pytest.mark.parametrize("dtype", DTYPES)
+@pytest.mark.parametrize("self_index", [True, False])
+def test_bodies_match_torch(ext, monkeypatch, dtype, self_index):
+    d = random_pairs(dtype, seed=1 + self_index)
+    assert d["i"].numel() > 5000 and d["bi"].numel() > 500
+    for name, index, n, body, pa, oa, width in passes(d, self_index):
+        want = torch_path(monkeypatch, pairs.blocked_sum, index, n, body, pa, oa, width)
+        got = native_path(monkeypatch, pairs.blocked_sum, index, n, body, pa, oa, width)
+        assert got.shape == want.shape and got.dtype == dtype, name
+        assert want.abs().max() > 0, name
+        assert torch.equal(got, want), f"{name}: max error {(got - want).abs().max():.3g}"
+
+
+@pytest.mark.parametrize("dtype", DTYPES)
+def test_wall_pressure_sorted_and_unsorted(ext, monkeypatch, dtype):
+    d = random_pairs(dtype, seed=5)
+    args = ((d["bdxt"], d["br"], d["bi"]),
+            (d["pressure"], d["rho"], d["at"], d["h"], 315.0 / (64.0 * math.pi * d["h"] ** 9)))
+    body = forces._wall_pressure_body
+    want = torch_path(monkeypatch, pairs.blocked_sum, d["bj"], d["m"], body, *args, 2)
+    got = native_path(monkeypatch, pairs.blocked_sum, d["bj"], d["m"], body, *args, 2)
+    assert torch.equal(got, want)                          # bj not sorted: pair-order scatter
+    order = torch.sort(d["bj"], stable=True).indices       # sorted by wall sample: row sums
+    bj = d["bj"][order]
+    pairs.mark_sorted(bj, d["m"])
+    sargs = ((d["bdxt"][:, order], d["br"][order], d["bi"][order]), args[1])
+    want = torch_path(monkeypatch, pairs.blocked_sum, bj, d["m"], body, *sargs, 2)
+    got = native_path(monkeypatch, pairs.blocked_sum, bj, d["m"], body, *sargs, 2)
+    assert torch.equal(got, want)
+
+
+@pytest.mark.parametrize("dtype", DTYPES)
+def test_pair_geometry(ext, monkeypatch, dtype):
+    d = random_pairs(dtype, seed=7)
+    x = torch.rand(d["n"], 3, dtype=dtype)
+    want_dx, want_r = torch_path(monkeypatch, pairs.pair_geometry, x, d["i"], x, d["j"])
+    monkeypatch.setenv("SPHGRAPH_NATIVE", "1")
+    dx, r = pairs.pair_geometry(x, d["i"], x, d["j"])
+    assert dx.t().is_contiguous() and dx.shape == want_dx.shape
+    assert torch.equal(dx, want_dx)
+    eps = torch.finfo(dtype).eps
+    assert float(((r - want_r).abs() / want_r.clamp_min(1e-30)).max()) <= 2 * eps
+    sq = dx * dx                                 # the search's own sum order, and a correctly
+    plain = ((sq[:, 0] + sq[:, 1]) + sq[:, 2]).numpy()      # rounded sqrt (torch's AVX-512
+    assert torch.equal(r, torch.from_numpy(np.sqrt(plain)))  # sqrt is within an ulp)
+    with pytest.raises(RuntimeError, match="out of range"):
+        pairs.pair_geometry(x, d["i"], x, d["j"] + d["n"])
+
+
+def test_bad_index_raises(ext, monkeypatch):
+    d = random_pairs(torch.float32, seed=9)
+    monkeypatch.setenv("SPHGRAPH_NATIVE", "1")
+    j = d["j"].clone()
+    j[3] = d["n"] + 4
+    with pytest.raises(RuntimeError, match="out of range"):
+        pairs.blocked_sum(d["i"], d["n"], forces._pressure_body, (d["dxt"], d["r"], d["i"], j),
+                          (d["dpi"], d["h"], -1.0), 3)
+
+
+def test_other_dtypes_and_mixed_run_torch(ext, monkeypatch):
+    d = random_pairs(torch.float32, seed=11)
+    monkeypatch.setenv("SPHGRAPH_NATIVE", "1")
+    psi64 = d["psi"].double()                       # mixed dtypes: the torch path
+    args = (d["bi"], d["n"], density._wall_poly6_body, (d["br"], d["bj"]), (psi64, d["h"], 1.0),
+            None)
+    assert torch.equal(pairs.blocked_sum(*args), torch_path(monkeypatch, pairs.blocked_sum, *args))
+    assert native.row_sums(d["bi"], d["n"], pairs._offsets(d["bi"], d["n"]),
+                           density._wall_poly6_body, (d["br"], d["bj"]),
+                           (psi64, d["h"], 1.0)) is None
+
+
+def run_dam_break(p, b, steps):
+    node = search(0.1)
+    for _ in range(steps):
+        nb = node.run(ctx(), p, b)["neighbours"]
+        p = advance(p, wcsph_accel(p, nb, b)[1], b)
+    return p
+
+
+def test_dam_break_native_matches_torch(ext, scene, monkeypatch):  # noqa: F811
+    p, b = scene
+    monkeypatch.setenv("SPHGRAPH_NATIVE", "0")
+    want = run_dam_break(p, b, 300)
+    monkeypatch.setenv("SPHGRAPH_NATIVE", "1")
+    calls = []
+    real = native.row_sums
+    monkeypatch.setattr(native, "row_sums", lambda *a: calls.append(1) or real(*a))
+    got = run_dam_break(p, b, 300)
+    assert len(calls) >= 300 * 5
+    moved = float((want.x - p.x).abs().max())
+    assert moved > p.spacing                               # the flow went somewhere
+    assert float((got.x - want.x).abs().max()) < 1e-5
+    assert float((got.v - want.v).abs().max()) < 1e-3 * max(float(want.v.abs().max()), 1.0)
+
+
+def test_native_off_never_calls_native(scene, monkeypatch):  # noqa: F811
+    p, b = scene
+    monkeypatch.setenv("SPHGRAPH_NATIVE", "0")
+
+    def boom(*a):
+        raise AssertionError("native path used with SPHGRAPH_NATIVE=0")
+    monkeypatch.setattr(native, "row_sums", boom)
+    monkeypatch.setattr(native, "geometry", boom)
+    run_dam_break(p, b, 3)
+
+
+def test_build_failure_warns_once_and_falls_back(scene, monkeypatch):  # noqa: F811
+    p, b = scene
+    monkeypatch.setenv("SPHGRAPH_NATIVE", "0")
+    nb = search(0.1).run(ctx(), p, b)["neighbours"]
+    want = wcsph_accel(p, nb, b)
+
+    def broken():
+        raise RuntimeError("Error building extension 'sphgraph_native_pairs': [1/2] c++ ...\n"
+                           "native_pairs.cpp:1: fatal error: torch/extension.h: No such file\n"
+                           "ninja: build stopped")
+    monkeypatch.setattr(native, "_state", {})
+    monkeypatch.setattr(native, "_build", broken)
+    monkeypatch.setenv("SPHGRAPH_NATIVE", "1")
+    with pytest.warns(RuntimeWarning, match="native pair kernels unavailable") as record:
+        got = wcsph_accel(p, nb, b)
+    assert len(record) == 1 and "\n" not in str(record[0].message)
+    assert "fatal error" in str(record[0].message)
+    assert all(torch.equal(g, w) for g, w in zip(got, want))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")                     # once: no second warning
+        wcsph_accel(p, nb, b)
+        pairs.pair_geometry(p.x, nb.i, p.x, nb.j)
