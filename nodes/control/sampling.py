@@ -11,7 +11,8 @@ A sample is sparse (eq 13), and ignored when matching, if max G_i < c1 or
 max G_i / sum G_i > c2 (defaults c1 = 1e-5, c2 = 0.4): too few particles, or one dominates.
 
 The (match point, particle) pairs come from the exact cell-list search of ``nodes.search``
-(particles binned once, match points as queries): O(N + K m) for K points with m particles each.
+(native on the CPU when it builds, else the torch cell list; particles binned once, match
+points as queries): O(N + K m) for K points with m particles each.
 Sums are accumulated in float64.
 """
 from __future__ import annotations
@@ -22,7 +23,7 @@ import torch
 
 from nodes.control.points import MatchPoints
 from nodes.pairs import gather, sum_to
-from nodes.search import radius_pairs
+from nodes.search import auto_backend, radius_pairs
 
 C1_DEFAULT, C2_DEFAULT = 1e-5, 0.4
 
@@ -58,7 +59,8 @@ def point_pairs(centres: torch.Tensor, radius: torch.Tensor, sigma: torch.Tensor
         e = torch.zeros(0, dtype=torch.int64, device=x.device)
         z = torch.zeros(0, dtype=torch.float64, device=x.device)
         return PointPairs(e, e.clone(), z.reshape(0, 3).expand(0, 3), z, k_count, n)
-    k, p = radius_pairs(centres.to(x.dtype), x, float(radius.max()))
+    k, p = radius_pairs(centres.to(x.dtype), x, float(radius.max()),
+                        backend=auto_backend(x.device))
     r = gather(x, p).double() - gather(centres, k).double()
     d2 = (r * r).sum(-1)
     inside = d2 < gather(radius, k).double() ** 2

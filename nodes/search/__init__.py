@@ -25,7 +25,7 @@ import math
 
 import torch
 
-__all__ = ["BACKENDS", "CellIndex", "NeighbourOverflowError", "build_index", "query_index",
+__all__ = ["BACKENDS", "CellIndex", "auto_backend", "NeighbourOverflowError", "build_index", "query_index",
            "radius_pairs"]
 
 BACKENDS = ("cell_list", "native", "cluster", "brute")
@@ -132,6 +132,15 @@ def radius_pairs(query: torch.Tensor, source: torch.Tensor | None, radius: float
         return radius_pairs_cluster(query, source, radius, max_neighbors=max_neighbors)
     from nodes.search.brute import radius_pairs_brute
     return radius_pairs_brute(query, source, radius)
+
+
+def auto_backend(device) -> str:
+    """The fastest exact backend for ``device``: ``native`` on the CPU when its extension
+    builds (compiling it on first use), else ``cell_list``. Both give the same pairs."""
+    if torch.device(device).type != "cpu":
+        return "cell_list"
+    from nodes.search.native import native_available
+    return "native" if native_available()[0] else "cell_list"
 
 
 # The two-phase cell-list API. Imported last: nodes.search.cell_list imports the helpers above.
