@@ -51,6 +51,23 @@ def ensure_ninja_on_path() -> None:
             return
 
 
+def load_once(state: dict, lock, build) -> bool:
+    """Run ``build`` once per process: ``state["module"]`` holds the module it returns, or
+    ``state["error"]`` the one-line reason it failed (thread-safe with ``lock``). True when this
+    call recorded a new failure (the caller may say so, once)."""
+    if "module" in state or "error" in state:
+        return False
+    with lock:
+        if "module" in state or "error" in state:
+            return False
+        try:
+            state["module"] = build()
+        except Exception as e:          # missing compiler / ninja, compile error, ...
+            state["error"] = one_line(e)
+            return True
+    return False
+
+
 def build_extension(name: str, source: Path, what: str):
     """The compiled module ``name`` from ``source`` (building it now when it is not cached);
     raises with the reason when there is no compiler, no ninja, no source or a build error.

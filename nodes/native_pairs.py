@@ -30,7 +30,7 @@ from pathlib import Path
 
 import torch
 
-from nodes.native_build import build_extension, one_line as _one_line
+from nodes.native_build import build_extension, load_once
 
 SOURCE = Path(__file__).with_name("native_pairs.cpp")
 EXTENSION_NAME = "sphgraph_native_pairs"
@@ -51,17 +51,11 @@ def _build():
 def extension():
     """The compiled module (built on first use), or None when it cannot be built: then one
     warning, once, and None from then on."""
-    if "module" not in _state and "error" not in _state:
-        with _lock:
-            if "module" not in _state and "error" not in _state:
-                try:
-                    _state["module"] = _build()
-                except Exception as e:          # missing compiler / ninja, compile error, ...
-                    _state["error"] = _one_line(e)
-                    # one line on stderr: no source line under it (line 0 of the .cpp)
-                    warnings.warn_explicit(f"sphgraph: native pair kernels unavailable, using "
-                                           f"the torch path ({_state['error']})", RuntimeWarning,
-                                           str(SOURCE), 0, module=__name__)
+    if load_once(_state, _lock, lambda: _build()):
+        # one line on stderr: no source line under it (line 0 of the .cpp)
+        warnings.warn_explicit(f"sphgraph: native pair kernels unavailable, using the torch "
+                               f"path ({_state['error']})", RuntimeWarning, str(SOURCE), 0,
+                               module=__name__)
     return _state.get("module")
 
 

@@ -28,7 +28,7 @@ from pathlib import Path
 
 import torch
 
-from nodes.native_build import build_extension, one_line as _one_line
+from nodes.native_build import build_extension, load_once
 from nodes.search import _check_finite, _check_inputs, _empty_pairs
 
 __all__ = ["NativeUnavailableError", "native_available", "radius_pairs_native"]
@@ -51,13 +51,7 @@ def _build():
 
 def _extension():
     """The compiled module, built on first use; raises :class:`NativeUnavailableError`."""
-    if "module" not in _state and "error" not in _state:
-        with _lock:
-            if "module" not in _state and "error" not in _state:
-                try:
-                    _state["module"] = _build()
-                except Exception as e:          # missing compiler / ninja, compile error, ...
-                    _state["error"] = _one_line(e)
+    load_once(_state, _lock, lambda: _build())
     if "error" in _state:
         raise NativeUnavailableError(f"neighbour search: the native backend is unavailable "
                                      f"({_state['error']}); use backend cell_list")
