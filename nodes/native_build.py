@@ -90,3 +90,24 @@ def build_extension(name: str, source: Path, what: str):
               file=sys.stderr, flush=True)
     return cpp_extension.load(name=name, sources=[str(source)], extra_cflags=CFLAGS,
                               extra_ldflags=LDFLAGS, verbose=False)
+
+
+def build_all() -> int:
+    """Compile (or load from the cache) every native extension now, saying what is available:
+    ``python -m nodes.native_build`` (scripts/setup.sh runs it, so that no run or test pays the
+    first build). Exit status 0 either way: the pure-torch paths serve without them."""
+    import time
+
+    from nodes import native_pairs
+    from nodes.search.native import native_available
+    t0 = time.perf_counter()
+    ok, why = native_available()
+    print(f"native neighbour search: {'ready' if ok else 'unavailable (' + why + ')'}")
+    ok = native_pairs.extension() is not None
+    print(f"native pair kernels: {'ready' if ok else 'unavailable (' + native_pairs._state.get('error', '') + ')'}"
+          f" ({time.perf_counter() - t0:.0f} s)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(build_all())

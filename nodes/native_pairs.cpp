@@ -54,18 +54,24 @@ Tensor row_sums(const Tensor& offsets, const Tensor& like, F pair) {
   return out;
 }
 
-// Accessors: contiguous copies (no-ops for the usual contiguous inputs).
+// Accessors: contiguous copies (no-ops for the usual contiguous inputs). An empty array reads
+// as zeros at index 0 (the index Idx::at substitutes for a bad one before check() raises):
+// its data pointer may be null.
+template <typename T> const T* zeros3() { static const T z[3] = {}; return z; }
 template <typename T> struct Axes {   // (3, P) or (3, N) rows
   Tensor t; const T* a0; const T* a1; const T* a2;
   explicit Axes(const Tensor& x) : t(x.contiguous()) {
     TORCH_CHECK(t.dim() == 2 && t.size(0) == 3, "expected (3, K) rows");
     const int64_t k = t.size(1);
     a0 = t.data_ptr<T>(); a1 = a0 + k; a2 = a1 + k;
+    if (k == 0) a0 = a1 = a2 = zeros3<T>();
   }
 };
 template <typename T> struct Vec {
   Tensor t; const T* d;
-  explicit Vec(const Tensor& x) : t(x.contiguous()), d(t.data_ptr<T>()) {}
+  explicit Vec(const Tensor& x) : t(x.contiguous()), d(t.data_ptr<T>()) {
+    if (t.numel() == 0) d = zeros3<T>();
+  }
   T operator[](int64_t i) const { return d[i]; }
 };
 struct Idx {   // pair -> particle in [0, bound); empty: the row itself
@@ -73,8 +79,7 @@ struct Idx {   // pair -> particle in [0, bound); empty: the row itself
   Idx(const Tensor& x, int64_t n)
       : t(x.contiguous()), d(t.numel() ? t.data_ptr<int64_t>() : nullptr), bound(n) {}
   int64_t at(int64_t k, int64_t p) const {
-    if (!d) return k;
-    const int64_t q = d[p];
+    const int64_t q = d ? d[p] : k;     // the row is checked too: arrays may be shorter
     if (static_cast<uint64_t>(q) < bound) return q;
     bad.store(true, std::memory_order_relaxed);
     return 0;

@@ -253,3 +253,52 @@ def test_build_failure_warns_once_and_falls_back(scene, monkeypatch):  # noqa: F
         warnings.simplefilter("error")                     # once: no second warning
         wcsph_accel(p, nb, b)
         pairs.pair_geometry(p.x, nb.i, p.x, nb.j)
+
+
+def test_self_index_rows_beyond_the_array_raise(ext, monkeypatch):
+    """A receiving index passed as the sorted index itself (the kernel uses the row) is bounds-
+    checked too: per-particle arrays shorter than the rows raise as the torch path does, instead
+    of reading past their end."""
+    d = random_pairs(torch.float32, seed=13)
+    k = int(d["bi"].max()) // 2                                  # rows >= k have wall pairs
+    wl = (d["bdxt"], d["br"], d["bi"], d["bj"])
+    cases = [(forces._pressure_wall_body, (d["dpi"][:k].clone(), d["psi"], d["h"])),
+             (forces._artificial_wall_body, (d["vt"][:, :k].contiguous(), d["psi"], d["h"], 1.0))]
+    for body, oa in cases:
+        with pytest.raises(IndexError):
+            torch_path(monkeypatch, pairs.blocked_sum, d["bi"], d["n"], body, wl, oa, 3)
+        monkeypatch.setenv("SPHGRAPH_NATIVE", "1")
+        with pytest.raises(RuntimeError, match="out of range"):
+            pairs.blocked_sum(d["bi"], d["n"], body, wl, oa, 3)
+
+
+EMPTY_ARRAY_CASES = """
+import sys, torch
+import nodes.native_pairs as native, nodes.pairs as pairs
+from nodes import density
+assert native.extension() is not None
+i = torch.zeros(4, dtype=torch.int64)
+if sys.argv[1] == "geometry":          # no positions to gather from
+    call = lambda: pairs.pair_geometry(torch.empty(0, 3), i, torch.rand(5, 3), i)
+else:                                  # no wall samples to weigh with
+    pairs.mark_sorted(i, 1)
+    call = lambda: pairs.blocked_sum(i, 1, density._wall_poly6_body, (torch.rand(4), i),
+                                     (torch.empty(0), 0.1, 1.0), None)
+try:
+    call()
+except RuntimeError as e:
+    print("raised:", e)
+"""
+
+
+@pytest.mark.parametrize("case", ["geometry", "wall_poly6"])
+def test_index_into_empty_array_raises_not_crashes(ext, case):
+    """Pairs indexing an empty array: an out-of-range error, not a read through a null pointer
+    (a segfault of the whole process)."""
+    import subprocess
+    import sys
+    res = subprocess.run([sys.executable, "-c", EMPTY_ARRAY_CASES, case], capture_output=True,
+                         text=True, timeout=300, env={**__import__("os").environ,
+                                                      "SPHGRAPH_NATIVE": "1"})
+    assert res.returncode == 0, f"rc {res.returncode}: {res.stderr[-500:]}"
+    assert "raised:" in res.stdout and "out of range" in res.stdout, res.stdout + res.stderr

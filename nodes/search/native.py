@@ -36,6 +36,10 @@ __all__ = ["NativeUnavailableError", "native_available", "radius_pairs_native"]
 SOURCE = Path(__file__).with_name("native_cell_list.cpp")
 EXTENSION_NAME = "sphgraph_native_cell_list"
 
+# the most points searched with 32-bit indices inside: int32 with a margin, so that the scan's
+# index arithmetic (candidates taken 8 at a time past a cell's end) cannot overflow
+NARROW_MAX = 2**31 - 1025
+
 _lock = threading.Lock()
 _state: dict = {}            # "module" once built, or "error" (the one-line reason)
 
@@ -74,7 +78,7 @@ def radius_pairs_native(query: torch.Tensor, source: torch.Tensor | None, radius
     ``nodes.search.radius_pairs``. CPU tensors, float32 or float64.
 
     ``wide_index`` (a test knob): int64 indices inside (True) or int32 (False, only valid below
-    2**31 - 1 points); None picks int32 whenever it fits. Both give the same pairs.
+    NARROW_MAX points); None picks int32 whenever it fits. Both give the same pairs.
     """
     r = _check_inputs(query, source, radius, check_finite=False)   # finiteness: in C++
     if query.device.type != "cpu":
@@ -87,10 +91,10 @@ def radius_pairs_native(query: torch.Tensor, source: torch.Tensor | None, radius
     self_search = source is None
     q = query.contiguous()
     s = q if self_search else source.contiguous()
-    wide = max(q.shape[0], s.shape[0]) >= 2**31 - 1
+    wide = max(q.shape[0], s.shape[0]) > NARROW_MAX
     if wide_index is not None:
         if not wide_index and wide:
-            raise ValueError("native cell list: more than 2**31 - 2 points need wide_index")
+            raise ValueError(f"native cell list: more than {NARROW_MAX} points need wide_index")
         wide = bool(wide_index)
     i, j, status = ext.radius_pairs(q, s, self_search, r, wide)
     if status:
