@@ -30,8 +30,9 @@ from pydantic import Field
 from graph import Node, NodeParams, Port
 from nodes.errors import NodeError
 from nodes.pairs import mark_sorted, pair_geometry
-from nodes.search import NeighbourOverflowError, build_index, query_index, radius_pairs
-from nodes.search.native import NativeUnavailableError, native_available
+from nodes.search import NeighbourOverflowError, auto_backend, build_index, query_index, \
+    radius_pairs
+from nodes.search.native import NativeUnavailableError
 from nodes.types import BOUNDARY, NEIGHBOURS, PARTICLES, Boundary, Neighbours, Particles
 
 
@@ -105,18 +106,14 @@ class NeighbourSearch(Node):
         with a one-line warning saying why."""
         if self.params.backend != "auto":
             return self.params.backend
-        if torch.device(device).type != "cpu":
-            return "cell_list"
-        ok, reason = native_available()
-        if not ok:
+        backend, reason = auto_backend(device)
+        if reason:
             ctx.warn(self.id, f"the native neighbour search is unavailable ({reason}); "
                      "searching with cell_list (the same pairs, slower)")
-            return "cell_list"
-        return "native"
+        return backend
 
     def _search(self, particles: Particles, boundary: Boundary | None, radius: float):
-        q, x = self.params, particles.x
-        backend = self._backend or (q.backend if q.backend != "auto" else "cell_list")
+        q, x, backend = self.params, particles.x, self._backend
         try:
             i, j = radius_pairs(x, None, radius, backend=backend,
                                 max_neighbors=q.max_neighbors)

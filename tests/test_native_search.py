@@ -20,7 +20,8 @@ from nodes.search.brute import radius_pairs_brute
 from nodes.search.cell_list import _padded_radius
 from nodes.search.native import NativeUnavailableError, native_available, radius_pairs_native
 from tests.helpers import ctx, fluid_box, tank
-from tests.test_neighbours import assert_same, assert_sorted, lattice, random_points, shell_points
+from tests.test_neighbours import assert_same, assert_sorted, face_queries, lattice, random_points, \
+    shell_points
 
 
 @pytest.fixture(scope="module", autouse=True)
@@ -115,15 +116,7 @@ def test_pairs_just_inside_and_outside_radius(r):
 def test_queries_far_away_and_huge_coordinates():
     s = random_points(500, 60, scale=2.0, offset=1.0)                     # in [1, 3]^3
     r = 0.4
-    lo, hi = s.min(0).values, s.max(0).values
-    near = []
-    for axis in range(3):
-        for side, ext in ((-1, lo), (1, hi)):
-            for gap in (0.1, 0.39, 0.399, 0.41, 1.0):
-                p = random_points(40, 61 + axis, scale=2.0, offset=1.0)
-                p[:, axis] = ext[axis] + side * gap
-                near.append(p)
-    near = torch.cat(near)
+    near = face_queries(s)
     both_widths(near, s, r)
     far = torch.tensor([[1e6, 2.0, 2.0], [2.0, -1e6, 2.0], [2.0, 2.0, 1e7], [-3e38, 3e38, 3e38],
                         [3e38, 2.0, 2.0], [2.0, 2.0, -3.4e38], [-50.0, -50.0, -50.0]])

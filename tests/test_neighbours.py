@@ -345,13 +345,10 @@ def test_moving_queries_against_static_walls(build_kw, query_kw):
         assert_same(query_index(index, fluid, **query_kw), radius_pairs_brute(fluid, w, r))
 
 
-@pytest.mark.parametrize("build_kw,query_kw", INDEX_VARIANTS)
-def test_queries_outside_the_box(build_kw, query_kw):
-    s = random_points(500, 60, scale=2.0, offset=1.0)                     # in [1, 3]^3
-    r = 0.4
-    index = build_index(s, r, **build_kw)
+def face_queries(s):
+    """Queries just outside each face of the sources' box (points in [1, 3]^3, radius 0.4),
+    at gaps inside and outside the radius."""
     lo, hi = s.min(0).values, s.max(0).values
-    # just outside each face, inside and outside the radius; then far away
     near = []
     for axis in range(3):
         for side, ext in ((-1, lo), (1, hi)):
@@ -359,7 +356,15 @@ def test_queries_outside_the_box(build_kw, query_kw):
                 p = random_points(40, 61 + axis, scale=2.0, offset=1.0)
                 p[:, axis] = ext[axis] + side * gap
                 near.append(p)
-    near = torch.cat(near)
+    return torch.cat(near)
+
+
+@pytest.mark.parametrize("build_kw,query_kw", INDEX_VARIANTS)
+def test_queries_outside_the_box(build_kw, query_kw):
+    s = random_points(500, 60, scale=2.0, offset=1.0)                     # in [1, 3]^3
+    r = 0.4
+    index = build_index(s, r, **build_kw)
+    near = face_queries(s)
     assert_same(query_index(index, near, **query_kw), radius_pairs_brute(near, s, r))
     far = torch.tensor([[1e6, 2.0, 2.0], [2.0, -1e6, 2.0], [2.0, 2.0, 1e7], [-3e38, 3e38, 3e38],
                         [3e38, 2.0, 2.0], [2.0, 2.0, -3.4e38], [-50.0, -50.0, -50.0]])

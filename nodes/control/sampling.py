@@ -60,7 +60,7 @@ def point_pairs(centres: torch.Tensor, radius: torch.Tensor, sigma: torch.Tensor
         z = torch.zeros(0, dtype=torch.float64, device=x.device)
         return PointPairs(e, e.clone(), z.reshape(0, 3).expand(0, 3), z, k_count, n)
     k, p = radius_pairs(centres.to(x.dtype), x, float(radius.max()),
-                        backend=auto_backend(x.device))
+                        backend=auto_backend(x.device)[0])
     r = gather(x, p).double() - gather(centres, k).double()
     d2 = (r * r).sum(-1)
     inside = d2 < gather(radius, k).double() ** 2

@@ -25,8 +25,8 @@ import math
 
 import torch
 
-__all__ = ["BACKENDS", "CellIndex", "auto_backend", "NeighbourOverflowError", "build_index", "query_index",
-           "radius_pairs"]
+__all__ = ["BACKENDS", "CellIndex", "NeighbourOverflowError", "auto_backend", "build_index",
+           "query_index", "radius_pairs"]
 
 BACKENDS = ("cell_list", "native", "cluster", "brute")
 
@@ -134,13 +134,16 @@ def radius_pairs(query: torch.Tensor, source: torch.Tensor | None, radius: float
     return radius_pairs_brute(query, source, radius)
 
 
-def auto_backend(device) -> str:
-    """The fastest exact backend for ``device``: ``native`` on the CPU when its extension
-    builds (compiling it on first use), else ``cell_list``. Both give the same pairs."""
+def auto_backend(device) -> tuple[str, str]:
+    """The fastest exact backend for ``device`` and, when that is not native on the CPU, why:
+    ``("native", "")`` on the CPU when its extension builds (compiling it on first use), else
+    ``("cell_list", reason)``; ``("cell_list", "")`` on other devices. Both give the same
+    pairs."""
     if torch.device(device).type != "cpu":
-        return "cell_list"
+        return "cell_list", ""
     from nodes.search.native import native_available
-    return "native" if native_available()[0] else "cell_list"
+    ok, reason = native_available()
+    return ("native", "") if ok else ("cell_list", reason)
 
 
 # The two-phase cell-list API. Imported last: nodes.search.cell_list imports the helpers above.
