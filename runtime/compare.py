@@ -4,7 +4,7 @@ their low-resolution preview, as numbers, a plot and a side-by-side picture (SPE
 
 Command line: ``sphgraph compare LR HR [HR2 ...] [--label NAME ...] [--json OUT.json]
 [--plot OUT.png] [--side-by-side OUT.png] [--times t1,t2,...] [--view iso|front|side|top]
-[--sigma M] [--deposit cube|point] [--volume spacing|equal] [--device D]``: a short table,
+[--sigma M] [--deposit cube|point] [--walls clip|none] [--volume spacing|equal] [--device D]``: a short table,
 and the result of ``compare_runs`` (plus ``plot`` / ``side_by_side`` entries) as JSON on
 stdout (the table then goes to stderr) or in --json OUT.json (the table on stdout).  Bad
 input: one line, exit 2.
@@ -12,11 +12,11 @@ input: one line, exit 2.
 Python API
 ----------
 ``compare_runs(lr_path, hr_paths, *, sigma=None, cell=None, volume="spacing", deposit="cube",
-device="cpu", self_check=True)``
+walls="clip", device="cpu", self_check=True)``
     ``hr_paths``: ``{label: path}`` (a path may be a run directory holding ``run.mcap``).
     Returns a JSON-ready dict::
 
-        {"lr":    {"path", "spacing", "volume", "deposit", "spacing_source", "particles", "frames",
+        {"lr":    {"path", "spacing", "volume", "deposit", "walls", "spacing_source", "particles", "frames",
                    "match_points", "keyframes"},
          "grid":  {"lo", "hi", "cell", "shape", "sigma", "domain_source"},
          "runs":  {label: {"path", "complete", "spacing", "spacing_source", "particles", "frames",
@@ -52,6 +52,10 @@ with C_p the indicator of the cube of side s centred on x_p (the fluid the parti
 for), is a smoothed fluid indicator (about 1 inside the fluid, 0 outside, whatever the
 resolution): a lattice that fills a box has exactly the box's field at any spacing.
 (``deposit="point"``: C_p = V delta(x - x_p) instead, the earlier definition.)
+Walls (``walls="clip"``, the default, when the preview's graph has a ``boundary.box_tank``): a
+cube that would reach through a wall of the tank is moved inside it (its centre to s/2 from the
+wall): fluid settles at a gap from a wall that depends on the spacing (about 0.3 s instead of
+0.5 s in the splash's pool), and the fluid a particle stands for is never beyond the wall.
 ``sigma`` (a standard deviation) is fixed in metres for all runs: the LR spacing by default.
 The grid is common to all runs: cell-centred cubes of side ``cell`` (default half the smaller
 of sigma and the LR spacing) covering the LR graph's ``boundary.box_tank`` box (else the LR
@@ -105,7 +109,7 @@ from runtime.errors import CommandError
 from runtime.mcap_read import McapReadError
 
 __all__ = ["compare_runs", "side_by_side", "plot_distance", "OccupancyGrid", "run_spacing",
-           "tank_box", "add_parser", "DEFINITIONS"]
+           "tank_box", "read_frames", "open_reference", "add_parser", "DEFINITIONS"]
 
 PARTICLES_TOPIC = "/particles"
 KEYFRAME_TOPIC = "/keyframes"
@@ -193,6 +197,11 @@ def _frames(log, wanted: set[int] | None = None) -> Iterator[Frame]:
         speed = (np.asarray(f["speed"], dtype=np.float32) if "speed" in f
                  else (np.linalg.norm(v, axis=1) if v is not None else None))
         yield Frame(ns, ns / 1e9, x, v, speed)
+
+
+def read_frames(path) -> Iterator[Frame]:
+    """The ``/particles`` frames of a run (an MCAP file or a run directory), in log order."""
+    yield from _frames(_open(path))
 
 
 def _nodes_edges(graph: Mapping[str, Any] | None):
@@ -382,13 +391,21 @@ class OccupancyGrid:
              * frac[..., 2][:, None, None, :]).reshape(len(u), -1)
         return idx, w
 
-    def field(self, x, volume: float, width: float = 0.0) -> torch.Tensor:
+    def field(self, x, volume: float, width: float = 0.0, walls=None) -> torch.Tensor:
         """phi on the grid (float32, ``shape``) of particles at ``x`` (N, 3), each of volume
         ``volume``, deposited as cubes of side ``width`` (exact cell overlaps) or, for
-        ``width`` 0, as points (cloud-in-cell weights)."""
+        ``width`` 0, as points (cloud-in-cell weights). ``walls`` (lo, hi): the tank's inner
+        box; a cube reaching through a wall is moved inside it (its centre to half a width
+        from the wall), since the fluid it stands for cannot be beyond the wall."""
         nx, ny, nz = self.shape
         grid = torch.zeros(nx * ny * nz, dtype=FIELD_DTYPE, device=self.device)
         xt = torch.as_tensor(np.asarray(x), device=self.device).reshape(-1, 3).double()
+        if walls is not None and width > 0 and len(xt):
+            wlo, whi = (torch.as_tensor(np.asarray(b, dtype=np.float64), device=self.device)
+                        for b in walls)
+            a, b = wlo + 0.5 * width, whi - 0.5 * width
+            mid = 0.5 * (wlo + whi)
+            xt = torch.minimum(torch.maximum(xt, torch.minimum(a, mid)), torch.maximum(b, mid))
         if len(xt):
             lo = torch.as_tensor(self.lo, device=self.device)
             n = torch.as_tensor(self.shape, device=self.device, dtype=torch.float64)
@@ -547,6 +564,8 @@ class _Reference:
             ext = np.maximum(hi - lo, self.sigma)
             lo, hi = lo - 0.05 * ext, hi + 0.05 * ext
             self.domain_source = "bounding box"
+        self.tank = (lo, hi) if box is not None else None
+        self.walls = self.tank     # cubes kept inside the tank's walls (compare_runs: walls=)
         self.grid = OccupancyGrid(lo, hi, self.sigma,
                                   cell or 0.5 * min(self.sigma, self.spacing), device)
         self.keyframes = _read_keyframes(self.log)
@@ -568,9 +587,17 @@ class _Reference:
         if ns not in self._phi:
             if len(self._phi) > 64:
                 self._phi.clear()
-            self._phi[ns] = self.grid.field(self.frames[ns].x, self.spacing ** 3,
-                                            self.width(self.spacing ** 3))
+            self._phi[ns] = self.field(self.frames[ns].x, self.spacing ** 3)
         return self._phi[ns]
+
+    def distance_to(self, ns: int, x, volume: float) -> float:
+        """distance_t of particles at ``x`` (N, 3), each of ``volume``, from the preview's
+        frame at log time ``ns`` (one of ``frames``)."""
+        return field_distance(self.phi(ns), self.field(x, volume))
+
+    def field(self, x, volume: float) -> torch.Tensor:
+        """phi of particles at ``x``, each of ``volume``, as every run's field is made."""
+        return self.grid.field(x, volume, self.width(volume), self.walls)
 
     def width(self, volume: float) -> float:
         """The side of the cube a particle of ``volume`` is deposited as (0: a point)."""
@@ -585,11 +612,19 @@ class _Reference:
 
     def describe(self) -> dict[str, Any]:
         return {"path": str(self.path), "spacing": self.spacing, "volume": self.volume_mode,
-                "deposit": self.deposit,
+                "deposit": self.deposit, "walls": "clip" if self.walls is not None else "none",
                 "spacing_source": self.spacing_source,
                 "particles": len(self.frames[min(self.frames)].x), "frames": len(self.frames),
                 "match_points": self.matcher.k if self.matcher else 0,
                 "keyframes": sum(kf.d1 is not None for kf in self.keyframes)}
+
+
+def open_reference(lr_path, sigma: float | None = None, cell: float | None = None,
+                   device: Any = "cpu") -> _Reference:
+    """The preview read once, as ``compare_runs`` reads it: ``frames`` ({log ns: Frame}),
+    ``spacing``, ``grid``, ``lookup(ns)`` (the preview's frame within 1 ns, or None) and
+    ``distance_to(ns, x, volume)`` for any particle set (cube deposit, the default)."""
+    return _Reference(_resolve(lr_path), sigma, cell, device)
 
 
 def _compare_one(ref: _Reference, path) -> dict[str, Any]:
@@ -612,7 +647,7 @@ def _compare_one(ref: _Reference, path) -> dict[str, Any]:
         if ns is None:
             continue
         times.append(ref.frames[ns].time)
-        dist.append(field_distance(ref.phi(ns), ref.grid.field(f.x, vol, ref.width(vol))))
+        dist.append(ref.distance_to(ns, f.x, vol))
         r = ref.reference(ns)
         if r is None:
             continue
@@ -663,22 +698,28 @@ def _time_range(frames: Mapping[int, Frame]) -> str:
 
 def compare_runs(lr_path, hr_paths: Mapping[str, Any], *, sigma: float | None = None,
                  cell: float | None = None, volume: str = "spacing", deposit: str = "cube",
-                 device: Any = "cpu", self_check: bool = True) -> dict[str, Any]:
+                 walls: str = "clip", device: Any = "cpu",
+                 self_check: bool = True) -> dict[str, Any]:
     """Distance and match-point velocity error of every HR run from the LR preview (see the
     module docstring for the result's layout and the definitions).  ``sigma``: smoothing
     width [m] (default the LR spacing); ``cell``: grid cell [m] (default sigma / 2);
     ``volume``: "spacing" (V = s^3 per particle) or "equal" (every HR particle carries
     N_LR s_LR^3 / N_HR, from the first frames: both fields then hold the same volume, which
-    leaves out a difference of total fluid volume between the runs' emitters)."""
+    leaves out a difference of total fluid volume between the runs' emitters); ``walls``:
+    "clip" (a cube reaching through a wall of the preview's tank is moved inside it) or
+    "none"."""
     if not hr_paths:
         raise CommandError("give at least one HR run to compare with the preview")
     if volume not in ("spacing", "equal"):
         raise CommandError(f"volume must be 'spacing' or 'equal', got {volume!r}")
     if deposit not in ("cube", "point"):
         raise CommandError(f"deposit must be 'cube' or 'point', got {deposit!r}")
+    if walls not in ("clip", "none"):
+        raise CommandError(f"walls must be 'clip' or 'none', got {walls!r}")
     ref = _Reference(lr_path, sigma, cell, device)
     ref.volume_mode = volume
     ref.deposit = deposit
+    ref.walls = ref.tank if walls == "clip" else None
     runs = {str(label): _compare_one(ref, _resolve(p)) for label, p in hr_paths.items()}
     out: dict[str, Any] = {"lr": ref.describe(),
                            "grid": {**ref.grid.describe(), "domain_source": ref.domain_source},
@@ -907,7 +948,7 @@ def cmd_compare(args) -> int:
     runs = dict(zip(labels, hr))
     try:
         result = compare_runs(args.lr, runs, sigma=args.sigma, volume=args.volume,
-                              deposit=args.deposit,
+                              deposit=args.deposit, walls=args.walls,
                               device=args.device)
         if args.plot:
             result["plot"] = plot_distance(result, args.plot)
@@ -959,6 +1000,10 @@ def add_parser(sub) -> None:
                    help="each particle is the cube of fluid its spacing stands for (default: "
                         "a box is the same field at every spacing) or a point (the lattice "
                         "then shows through near every surface: 0.4%% to 1.2%% of distance)")
+    p.add_argument("--walls", default="clip", choices=["clip", "none"],
+                   help="a cube reaching through a wall of the preview's tank is moved inside "
+                        "it (default: particles settle closer to walls than half a spacing by "
+                        "an amount that depends on the spacing) or left as it is")
     p.add_argument("--volume", default="spacing", choices=["spacing", "equal"],
                    help="particle volume in the occupancy field: spacing^3 (default) or the "
                         "LR fluid volume shared equally (ignores a total-volume difference)")

@@ -175,6 +175,34 @@ def test_cube_deposit_makes_a_box_the_same_at_every_spacing(tmp_path):
         assert point["runs"][k]["distance"] > 0.003, (k, point["runs"][k]["distance"])
 
 
+def test_cubes_reaching_through_a_wall_are_moved_inside(tmp_path):
+    """The layer next to the wall at x = 0 settled to 0.3 s from it instead of 0.5 s: with
+    walls="clip" (default) each of its cubes is moved back inside the tank, so the field is
+    the lattice's own (distance 0); unclipped, the distance is that of the layer's smoothed
+    profile shifted by 0.2 s (by quadrature)."""
+    s = 0.01
+    x = lattice([0.0, 0.0, 0.0], [0.2, 0.06, 0.2], s)      # the tank is [0, 0.2]^3
+    settled = x.copy()
+    settled[x[:, 0] < s, 0] -= 0.2 * s
+    lr = write_run(tmp_path / "lr", steady(x, 0.0), s)
+    hr = write_run(tmp_path / "hr", steady(settled, 0.0), s)
+    clip = compare_runs(lr, {"hr": hr})
+    none = compare_runs(lr, {"hr": hr}, walls="none")
+    assert clip["lr"]["walls"] == "clip" and none["lr"]["walls"] == "none"
+    assert clip["runs"]["hr"]["distance"] < 1e-6
+    # unclipped: the layer's smoothed profile f(x) = Phi(x / sigma) - Phi((x - s) / sigma)
+    # shifted by d = 0.2 s, over the fluid's depth; L1 per unit area computed by quadrature
+    d, sigma = 0.2 * s, s
+    xs = np.linspace(-6 * s, 7 * s, 20001)
+    phi = np.vectorize(lambda u: 0.5 * (1 + math.erf(u / math.sqrt(2))))
+    f = lambda u: phi(u / sigma) - phi((u - s) / sigma)   # noqa: E731
+    l1 = np.abs(f(xs) - f(xs + d)).sum() * (xs[1] - xs[0])
+    expected = l1 * (0.06 * 0.2) / (0.2 * 0.06 * 0.2)
+    assert none["runs"]["hr"]["distance"] == pytest.approx(expected, rel=0.05)
+    with pytest.raises(CommandError, match="walls"):
+        compare_runs(lr, {"hr": hr}, walls="sometimes")
+
+
 def test_cube_weights_conserve_volume_and_follow_the_overlap():
     """Hand-computed overlaps: a cube of 1.5 cells from u = 2.0 to 3.5 along x puts 2/3 of
     its volume in cell 2 and 1/3 in cell 3; weights always sum to one, also at the edge."""

@@ -1,18 +1,18 @@
-"""The ``sphgraph bench`` subcommands: accuracy, throughput, scaling, neighbours.
+"""The ``sphgraph bench`` subcommands: accuracy, throughput, scaling, neighbours, control-bound.
 
 Each benchmark lives in its own module (runtime.bench.accuracy, .throughput, .scaling,
-.neighbours) with an ``add_parser(sub)`` of its own; the shared helpers are in
+.neighbours, .control_bound) with an ``add_parser(sub)`` of its own; the shared helpers are in
 runtime.bench.common. Bad options raise runtime.errors.CommandError (one line, exit 2).
 """
 from __future__ import annotations
 
 import importlib
 
-BENCHMARKS = ("accuracy", "throughput", "scaling", "neighbours")
+BENCHMARKS = ("accuracy", "throughput", "scaling", "neighbours", "control_bound")
 
 
 def add_parser(sub) -> None:
-    p = sub.add_parser("bench", help="benchmarks: accuracy, throughput, scaling, neighbours",
+    p = sub.add_parser("bench", help="benchmarks: accuracy, throughput, scaling, neighbours, control-bound",
                        description="Benchmarks (commands, never timed tests); docs/benchmarks.md "
                        "lists the figures they gave and how to reproduce them.")
     bench = p.add_subparsers(dest="benchmark", required=True)
