@@ -23,6 +23,7 @@ walls="clip", device="cpu", self_check=True)``
                            "common_frames",
                            "distance", "distance_max", "distance_final",
                            "distance_series": {"time": [...], "value": [...]},
+                           "distance_in_match_points", "distance_in_match_points_series",
                            "match_velocity_error",
                            "match_velocity_error_series": {"time": [...], "value": [...]},
                            "match_samples", "match_source": {"keyframe": n, "sampled": n}}},
@@ -80,6 +81,12 @@ of cubes: the splash's drop at low vs medium resolution leaves 0.1%.  A larger d
 t = 0 between real runs means the emitters made different fluid (``emit.fluid_box`` fills floor(L / s) cells per axis, so a
 spacing that does not divide the box leaves a thinner box at that resolution).
 
+**Distance inside the match points.**  The same sum over the grid cells whose centres lie in
+a match point's sphere (those of the keyframe in use at t: the one recorded at t, else the
+latest before it), divided by the preview's phi over those cells: how far HR is from the
+preview where the artist asked for control. ``distance_in_match_points`` is its mean over the
+frames where the preview has fluid there (None without match points).
+
 **Match-point velocity error.**  At each common frame time t the LR samples come from the LR
 keyframe recorded at t (``/keyframes``, within 1e-9 s); if none was recorded at t, the LR frame
 itself is sampled at the match points of the latest keyframe at or before t (the first
@@ -126,6 +133,10 @@ DEFINITIONS = {
     "distance_growth": "mean over common frame times of distance_t - distance_0: what the "
                        "motion adds to the distance of the two discretisations of the initial "
                        "fluid (distance_initial), which no control can change",
+    "distance_in_match_points": "the distance restricted to the grid cells inside the match "
+                                "points (of the keyframe in use at each frame): sum over those "
+                                "cells of |phi_LR - phi_HR| / sum of phi_LR, mean over frames "
+                                "where the preview has fluid there",
     "match_velocity_error": "mean over common frame times of the mean over match points not "
                             "sparse in either run of |D1_HR - D1_LR| [m/s] (D1: eq 10 velocity "
                             "sample; LR from the keyframe at that time, else sampled from the "
@@ -429,10 +440,35 @@ class OccupancyGrid:
         return g.contiguous()
 
 
+    def ball_mask(self, centres, radii) -> torch.Tensor:
+        """The cells (bool, ``shape``) whose centres lie within any of the balls."""
+        mask = torch.zeros(self.shape, dtype=torch.bool, device=self.device)
+        axes = [torch.as_tensor(self.lo[a] + self.cell * (np.arange(n) + 0.5),
+                                device=self.device) for a, n in enumerate(self.shape)]
+        for c, r in zip(np.asarray(centres, np.float64).reshape(-1, 3),
+                        np.asarray(radii, np.float64).reshape(-1)):
+            sl = []
+            for a in range(3):
+                i0 = max(int(math.floor((c[a] - r - self.lo[a]) / self.cell)), 0)
+                i1 = min(int(math.ceil((c[a] + r - self.lo[a]) / self.cell)) + 1, self.shape[a])
+                sl.append(slice(i0, max(i0, i1)))
+            d2 = ((axes[0][sl[0]] - c[0]) ** 2)[:, None, None] \
+                + ((axes[1][sl[1]] - c[1]) ** 2)[None, :, None] \
+                + ((axes[2][sl[2]] - c[2]) ** 2)[None, None, :]
+            mask[sl[0], sl[1], sl[2]] |= d2 <= r * r
+        return mask
+
+
 def field_distance(phi_ref: torch.Tensor, phi: torch.Tensor) -> float:
     """sum |phi_ref - phi| / sum phi_ref (NaN when phi_ref is empty), summed in float64."""
     den = float(phi_ref.sum(dtype=torch.float64))
     return float((phi_ref - phi).abs().sum(dtype=torch.float64)) / den if den > 0 else math.nan
+
+
+def region_distance(phi_ref: torch.Tensor, phi: torch.Tensor, mask: torch.Tensor) -> float:
+    """:func:`field_distance` over the cells of ``mask`` only (NaN when phi_ref has no fluid
+    there)."""
+    return field_distance(phi_ref[mask], phi[mask])
 
 
 # --------------------------------------------------------------------------------------------
@@ -573,6 +609,7 @@ class _Reference:
         self.matcher = _Matcher(self.keyframes, c1, c2, device) if self.keyframes else None
         self._refs: dict[int, Any] = {}
         self._phi: dict[int, torch.Tensor] = {}
+        self._masks: dict[tuple, torch.Tensor] = {}
         self.volume_mode = "spacing"
         self.deposit = "cube"
         self.total_volume = len(first.x) * self.spacing ** 3
@@ -589,6 +626,15 @@ class _Reference:
                 self._phi.clear()
             self._phi[ns] = self.field(self.frames[ns].x, self.spacing ** 3)
         return self._phi[ns]
+
+    def match_mask(self, kf: "_Keyframe") -> torch.Tensor:
+        """The grid cells inside the match points of keyframe ``kf`` (cached by position)."""
+        key = (np.asarray(kf.x, np.float64).tobytes(), np.asarray(kf.radius).tobytes())
+        if key not in self._masks:
+            if len(self._masks) > 16:
+                self._masks.clear()
+            self._masks[key] = self.grid.ball_mask(kf.x, kf.radius)
+        return self._masks[key]
 
     def distance_to(self, ns: int, x, volume: float) -> float:
         """distance_t of particles at ``x`` (N, 3), each of ``volume``, from the preview's
@@ -630,7 +676,7 @@ def open_reference(lr_path, sigma: float | None = None, cell: float | None = Non
 def _compare_one(ref: _Reference, path) -> dict[str, Any]:
     log = ref.log if Path(path) == ref.path else _open(path)
     first: Frame | None = None
-    times, dist, vtimes, verr = [], [], [], []
+    times, dist, vtimes, verr, mtimes, mdist = [], [], [], [], [], []
     n_frames = samples = 0
     source = {"keyframe": 0, "sampled": 0}
     has_velocity = True
@@ -647,7 +693,14 @@ def _compare_one(ref: _Reference, path) -> dict[str, Any]:
         if ns is None:
             continue
         times.append(ref.frames[ns].time)
-        dist.append(ref.distance_to(ns, f.x, vol))
+        phi = ref.field(f.x, vol)
+        dist.append(field_distance(ref.phi(ns), phi))
+        hit = ref.matcher.at(ref.frames[ns].time) if ref.matcher is not None else None
+        if hit is not None:
+            d = region_distance(ref.phi(ns), phi, ref.match_mask(hit[0]))
+            if math.isfinite(d):
+                mtimes.append(ref.frames[ns].time)
+                mdist.append(d)
         r = ref.reference(ns)
         if r is None:
             continue
@@ -684,6 +737,8 @@ def _compare_one(ref: _Reference, path) -> dict[str, Any]:
         "distance_growth": (_mean([d - dist[0] for d in dist])
                             if math.isfinite(dist[0]) else None),
         "distance_series": _series(times, dist),
+        "distance_in_match_points": _mean(mdist) if mdist else None,
+        "distance_in_match_points_series": _series(mtimes, mdist),
         "match_velocity_error": _mean(verr) if ref.matcher is not None and has_velocity else None,
         "match_velocity_error_series": _series(vtimes, verr),
         "match_samples": samples, "match_source": source,

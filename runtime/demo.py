@@ -72,6 +72,7 @@ def run_demo(scene: str, out: str | Path, lr: str = "low", hr: str = "medium",
                              "distance_final": c.get("distance_final"),
                              "distance_initial": c.get("distance_initial"),
                              "distance_growth": c.get("distance_growth"),
+                             "distance_in_match_points": c.get("distance_in_match_points"),
                              "match_velocity_error": c["match_velocity_error"],
                              "distance_series": c.get("distance_series")}
     base = report["runs"]["hr"]
@@ -80,6 +81,9 @@ def run_demo(scene: str, out: str | Path, lr: str = "low", hr: str = "medium",
         r["wall_overhead"] = r["wall_s"] / base["wall_s"] - 1.0
         r["closer_than_uncontrolled"] = (base["distance"] / r["distance"]
                                          if r["distance"] else float("inf"))
+        m, m0 = r.get("distance_in_match_points"), base.get("distance_in_match_points")
+        r["in_match_points_closer_than_uncontrolled"] = (m0 / m if m and m0 is not None
+                                                         else None)
         g, g0 = r.get("distance_growth"), base.get("distance_growth")
         r["growth_closer_than_uncontrolled"] = (g0 / g if g and g0 is not None and g > 0
                                                 else None)
@@ -94,7 +98,8 @@ def format_report(r: dict) -> str:
     lines = [f"{r['scene']}: LR {r['lr']} -> HR {r['hr']}, t = 0 .. {r['until']:g} s "
              f"({r['machine']})",
              f"  {'run':<12} {'particles':>9} {'steps':>7} {'wall s':>8} {'overhead':>9} "
-             f"{'distance':>9} {'closer':>7} {'growth':>8} {'closer':>7} {'|dD1| m/s':>10}"]
+             f"{'distance':>9} {'closer':>7} {'growth':>8} {'closer':>7} {'in points':>9} "
+             f"{'closer':>7} {'|dD1| m/s':>10}"]
     lr = r["lr_run"]
     lines.append(f"  {'lr':<12} {lr['particles']:>9} {lr['steps']:>7} {lr['wall_s']:>8.1f}")
     for d, x in r["runs"].items():
@@ -103,10 +108,13 @@ def format_report(r: dict) -> str:
             else "-"
         err, g = x["match_velocity_error"], x.get("distance_growth")
         gc = x.get("growth_closer_than_uncontrolled")
+        mp, mc = x.get("distance_in_match_points"), x.get("in_match_points_closer_than_uncontrolled")
         lines.append(f"  {d:<12} {x['particles']:>9} {x['steps']:>7} {x['wall_s']:>8.1f} "
                      f"{over:>9} {x['distance']:>9.4f} {closer:>7} "
                      f"{'-' if g is None else format(g, '.4f'):>8} "
                      f"{'-' if gc is None else format(gc, '.2f') + 'x':>7} "
+                     f"{'-' if mp is None else format(mp, '.4f'):>9} "
+                     f"{'-' if mc is None else format(mc, '.2f') + 'x':>7} "
                      f"{'-' if err is None else format(err, '.4f'):>10}")
     return "\n".join(lines)
 

@@ -203,6 +203,39 @@ def test_cubes_reaching_through_a_wall_are_moved_inside(tmp_path):
         compare_runs(lr, {"hr": hr}, walls="sometimes")
 
 
+def test_distance_inside_the_match_points_sees_only_their_cells(tmp_path):
+    """HR differs from the preview only by a blob far from every match point: the whole-tank
+    distance sees it, the distance inside the match points is 0; a blob inside the first
+    match point is seen by both, and by the region one as its share of the fluid there."""
+    s = 0.01
+    pool = lattice([0.0, 0.0, 0.0], [0.2, 0.08, 0.2], s)
+    centre, radius = np.array([[0.06, 0.06, 0.06]]), 0.025
+    lr = write_run(tmp_path / "lr", steady(pool, 0.0), s, points=(centre, radius))
+    far = np.concatenate([pool, lattice([0.15, 0.15, 0.15], [0.19, 0.19, 0.19], s)])
+    near = np.concatenate([pool, lattice([0.04, 0.09, 0.04], [0.08, 0.11, 0.08], s)])
+    r = compare_runs(lr, {"far": write_run(tmp_path / "far", steady(far, 0.0), s),
+                          "near": write_run(tmp_path / "near", steady(near, 0.0), s)})
+    f, n = r["runs"]["far"], r["runs"]["near"]
+    assert f["distance"] == pytest.approx(64 / 3200, rel=1e-4)   # the blob's volume, apart
+    assert f["distance_in_match_points"] < 1e-6
+    assert n["distance"] > 0.005 and n["distance_in_match_points"] > n["distance"]
+    assert len(n["distance_in_match_points_series"]["value"]) == 3
+    # by hand: the same sums over the cells within the sphere
+    ref = compare.open_reference(lr)
+    ns = min(ref.frames)
+    mask = ref.grid.ball_mask(centre, [radius])
+    cells = np.stack(np.meshgrid(*[ref.grid.lo[a] + ref.grid.cell * (np.arange(m) + 0.5)
+                                   for a, m in enumerate(ref.grid.shape)], indexing="ij"), -1)
+    assert torch.equal(mask, torch.as_tensor(((cells - centre[0]) ** 2).sum(-1) <= radius ** 2))
+    pl, ph = ref.phi(ns).double(), ref.field(near, s ** 3).double()
+    assert n["distance_in_match_points"] == pytest.approx(
+        float((pl - ph).abs()[mask].sum() / pl[mask].sum()), rel=1e-4)   # frames are float32
+    # a preview without match points: no region distance
+    plain = write_run(tmp_path / "plain", steady(pool, 0.0), s)
+    assert compare_runs(plain, {"far": tmp_path / "far"})["runs"]["far"][
+        "distance_in_match_points"] is None
+
+
 def test_cube_weights_conserve_volume_and_follow_the_overlap():
     """Hand-computed overlaps: a cube of 1.5 cells from u = 2.0 to 3.5 along x puts 2/3 of
     its volume in cell 2 and 1/3 in cell 3; weights always sum to one, also at the edge."""
