@@ -112,7 +112,10 @@ def control_bound(demo: str | Path, h: Sequence[float] = DEFAULT_H, rate: int = 
     if not cmp_path.exists():
         raise CommandError(f"{cmp_path}: no such file (run `sphgraph demo SCENE --out {demo}` "
                            "first)")
-    report_in = json.loads(cmp_path.read_text())
+    try:
+        report_in = json.loads(cmp_path.read_text())
+    except (OSError, ValueError) as e:
+        raise CommandError(f"{cmp_path}: cannot read the demo's report ({e})") from None
     lr_mcap, hr_mcap = demo / "lr" / "run.mcap", demo / "hr" / "run.mcap"
     for p in (lr_mcap, hr_mcap):
         if not p.exists():
@@ -137,7 +140,8 @@ def control_bound(demo: str | Path, h: Sequence[float] = DEFAULT_H, rate: int = 
     if box is None:
         raise CommandError(f"{lr_mcap}: the preview's graph has no boundary.box_tank")
     lo, hi = box
-    wanted = {ns for ns in frame_times if dense.lookup(ns) is not None}
+    # the dense frames at the demo's frame times, where the distance is taken
+    wanted = {dense.lookup(ns) for ns in frame_times} - {None}
     oracle = {}
     for hf in h:
         radius = hf * ref.spacing
@@ -145,7 +149,7 @@ def control_bound(demo: str | Path, h: Sequence[float] = DEFAULT_H, rate: int = 
         times, values = [], []
         for t, x in advect(frames, first.x, radius, lo, hi):
             ns = dense.lookup(int(round(t * 1e9)))
-            if ns is None or not any(abs(ns - w) <= 1 for w in wanted):
+            if ns not in wanted:
                 continue
             times.append(round(t, 9))
             values.append(dense.distance_to(ns, x, s_hr ** 3))
