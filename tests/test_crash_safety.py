@@ -184,8 +184,11 @@ def _start_run(out_dir: Path, until: float = 2.0) -> subprocess.Popen:
     cmd = [sys.executable, "-m", "runtime.cli", "run", str(ROOT / "graphs" / "splash.json"),
            "--set", "particles.fps=1000", "--until", str(until), "--out", str(out_dir), "--quiet"]
     env = dict(os.environ, PYTHONPATH=str(ROOT), OMP_NUM_THREADS="1")
+    # SIGINT as a terminal's foreground job has it: a suite started in the background by a
+    # non-interactive shell inherits SIGINT ignored, and the child would ignore our Ctrl-C
     return subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True)
+                            stderr=subprocess.PIPE, text=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
 
 
 def _wait_for_chunks(proc: subprocess.Popen, path: Path, n: int, deadline_s: float = 120.0) -> int:

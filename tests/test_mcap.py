@@ -466,14 +466,20 @@ def test_sigint_during_a_write_is_held_until_the_record_is_whole(tmp_path, monke
         return real(self, *a, **kw)
 
     monkeypatch.setattr(Writer, "add_message", add_message_with_interrupt)
-    out = McapOutput(tmp_path, {})
-    ch = out.channel("/m", "m", FRONT_SCHEMA)
-    with pytest.raises(KeyboardInterrupt):
-        try:
-            ch.write(0.0, {"time": 0.0, "x_front": 1.0})
-        finally:
-            out.close()
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    # Python's own Ctrl-C handler, as in a terminal (a suite started in the background by a
+    # non-interactive shell inherits SIGINT ignored)
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        out = McapOutput(tmp_path, {})
+        ch = out.channel("/m", "m", FRONT_SCHEMA)
+        with pytest.raises(KeyboardInterrupt):
+            try:
+                ch.write(0.0, {"time": 0.0, "x_front": 1.0})
+            finally:
+                out.close()
+        assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    finally:
+        signal.signal(signal.SIGINT, previous)
     (_, t, msg), = read_messages(tmp_path / "run.mcap")
     assert msg == {"time": 0.0, "x_front": 1.0}
     assert summary(tmp_path / "run.mcap")["complete"] is True
