@@ -190,7 +190,8 @@ def control_bound(demo: str | Path, h: Sequence[float] = DEFAULT_H, rate: int = 
     }
 
 
-def _table(report: dict) -> str:
+def format_table(report: dict) -> str:
+    """The report as a short table: distance and ratio to the uncontrolled run per row."""
     def row(name, r):
         d, c = r.get("distance"), r.get("closer_than_uncontrolled")
         return (f"{name:<24} {'-' if d is None else f'{d:.4f}':>9} "
@@ -224,10 +225,11 @@ def cmd_control_bound(args) -> int:
         positive(v, "--h")
     positive(args.rate, "--rate", integer=True)
     report = control_bound(args.demo, h=h, rate=args.rate)
-    print(_table(report))
+    print(format_table(report))
     if args.out:
         print(f"wrote {write_json(args.out, report)}")
     return 0
 
 
-__all__ = ["advect", "control_bound", "preview_velocity", "add_parser", "cmd_control_bound"]
+__all__ = ["advect", "control_bound", "format_table", "preview_velocity", "add_parser",
+           "cmd_control_bound"]
