@@ -4,10 +4,10 @@ their low-resolution preview, as numbers, a plot and a side-by-side picture (SPE
 
 Command line: ``sphgraph compare LR HR [HR2 ...] [--label NAME ...] [--json OUT.json]
 [--plot OUT.png] [--side-by-side OUT.png] [--times t1,t2,...] [--view iso|front|side|top]
-[--sigma M] [--deposit cube|point] [--walls clip|none] [--volume spacing|equal] [--device D]``: a short table,
-and the result of ``compare_runs`` (plus ``plot`` / ``side_by_side`` entries) as JSON on
-stdout (the table then goes to stderr) or in --json OUT.json (the table on stdout).  Bad
-input: one line, exit 2.
+[--sigma M] [--deposit cube|point] [--walls clip|none] [--volume spacing|equal]
+[--device D]``: a short table, and the result of ``compare_runs`` (plus ``plot`` /
+``side_by_side`` entries) as JSON on stdout (the table then goes to stderr) or in --json
+OUT.json (the table on stdout).  Bad input: one line, exit 2.
 
 Python API
 ----------
@@ -16,8 +16,8 @@ walls="clip", device="cpu", self_check=True)``
     ``hr_paths``: ``{label: path}`` (a path may be a run directory holding ``run.mcap``).
     Returns a JSON-ready dict::
 
-        {"lr":    {"path", "spacing", "volume", "deposit", "walls", "spacing_source", "particles", "frames",
-                   "match_points", "keyframes"},
+        {"lr":    {"path", "spacing", "volume", "deposit", "walls", "spacing_source",
+                   "particles", "frames", "match_points", "keyframes"},
          "grid":  {"lo", "hi", "cell", "shape", "sigma", "domain_source"},
          "runs":  {label: {"path", "complete", "spacing", "spacing_source", "particles", "frames",
                            "common_frames",
@@ -438,7 +438,6 @@ class OccupancyGrid:
                                                self.kernel.view(1, 1, -1), padding=self.radius)
                 g = x.reshape(shape).movedim(-1, axis)
         return g.contiguous()
-
 
     def ball_mask(self, centres, radii) -> torch.Tensor:
         """The cells (bool, ``shape``) whose centres lie within any of the balls."""

@@ -81,17 +81,20 @@ def run_demo(scene: str, out: str | Path, lr: str = "low", hr: str = "medium",
         r["wall_overhead"] = r["wall_s"] / base["wall_s"] - 1.0
         r["closer_than_uncontrolled"] = (base["distance"] / r["distance"]
                                          if r["distance"] else float("inf"))
-        m, m0 = r.get("distance_in_match_points"), base.get("distance_in_match_points")
-        r["in_match_points_closer_than_uncontrolled"] = (m0 / m if m and m0 is not None
-                                                         else None)
-        g, g0 = r.get("distance_growth"), base.get("distance_growth")
-        r["growth_closer_than_uncontrolled"] = (g0 / g if g and g0 is not None and g > 0
-                                                else None)
+        r["in_match_points_closer_than_uncontrolled"] = _closer(
+            base.get("distance_in_match_points"), r.get("distance_in_match_points"))
+        r["growth_closer_than_uncontrolled"] = _closer(base.get("distance_growth"),
+                                                       r.get("distance_growth"))
     (out / "compare.json").write_text(json.dumps(report, indent=2) + "\n")
     side_by_side(keyframes, labelled, None, out / "side_by_side.png")
     plot_distance(cmp, out / "distance.png")
     log(format_report(report))
     return report
+
+
+def _closer(base: float | None, value: float | None) -> float | None:
+    """How many times closer than the uncontrolled run (base / value); None when unknown."""
+    return base / value if base is not None and value is not None and value > 0 else None
 
 
 def format_report(r: dict) -> str:
@@ -108,7 +111,8 @@ def format_report(r: dict) -> str:
             else "-"
         err, g = x["match_velocity_error"], x.get("distance_growth")
         gc = x.get("growth_closer_than_uncontrolled")
-        mp, mc = x.get("distance_in_match_points"), x.get("in_match_points_closer_than_uncontrolled")
+        mp = x.get("distance_in_match_points")
+        mc = x.get("in_match_points_closer_than_uncontrolled")
         lines.append(f"  {d:<12} {x['particles']:>9} {x['steps']:>7} {x['wall_s']:>8.1f} "
                      f"{over:>9} {x['distance']:>9.4f} {closer:>7} "
                      f"{'-' if g is None else format(g, '.4f'):>8} "

@@ -12,7 +12,8 @@ BENCHMARKS = ("accuracy", "throughput", "scaling", "neighbours", "control_bound"
 
 
 def add_parser(sub) -> None:
-    p = sub.add_parser("bench", help="benchmarks: accuracy, throughput, scaling, neighbours, control-bound",
+    p = sub.add_parser("bench", help="benchmarks: accuracy, throughput, scaling, neighbours, "
+                       "control-bound",
                        description="Benchmarks (commands, never timed tests); docs/benchmarks.md "
                        "lists the figures they gave and how to reproduce them.")
     bench = p.add_subparsers(dest="benchmark", required=True)

@@ -14,9 +14,9 @@ velocity field
 where none is within h), with the preview re-run from its stored graph logging frames at
 ``rate`` times the demo's frame rate; between two such frames u is linear in time and the
 particles take one midpoint (RK2) step, kept inside the tank. There are no HR dynamics at
-all: no pressure, no viscosity, no control gain. Its distance (``sphgraph compare``'s, against the preview that drove it) is what copying the
-preview's motion exactly gives on that metric; a controlled HR run, which also obeys its own
-dynamics, is not expected to get closer.
+all: no pressure, no viscosity, no control gain. Its distance (``sphgraph compare``'s,
+against the preview that drove it) is what copying the preview's motion exactly gives on that
+metric; a controlled HR run, which also obeys its own dynamics, is not expected to get closer.
 
 (It is not a proof: HR's own pressure keeps its particles evenly spread, which kinematic
 advection does not, and a smaller h follows the preview's particles more closely but clumps
@@ -67,28 +67,27 @@ def preview_velocity(xs: torch.Tensor, vs: torch.Tensor, x: torch.Tensor, h: flo
 
 
 def advect(frames: Sequence[tuple[float, np.ndarray, np.ndarray]], x0, h: float, lo, hi,
-           margin: float = 0.0, backend: str = "auto") -> Iterator[tuple[float, np.ndarray]]:
+           backend: str = "auto") -> Iterator[tuple[float, np.ndarray]]:
     """Carry points from ``x0`` (at the first frame's time) by the velocity field of
     ``frames`` ((time, x, v) in increasing time, the same particles in each): one midpoint
-    step per frame interval, u linear in time between frames, positions kept in
-    [lo + margin, hi - margin]. Yields (time, positions) at every frame, the first included."""
+    step per frame interval, u linear in time between frames, positions kept in [lo, hi].
+    Yields (time, positions) at every frame, the first included."""
+    def tensors(frame):
+        return tuple(torch.as_tensor(a, dtype=torch.float64) for a in frame[1:])
+
     x = torch.as_tensor(np.asarray(x0), dtype=torch.float64).clone()
-    lo_t = torch.as_tensor(lo, dtype=torch.float64) + margin
-    hi_t = torch.as_tensor(hi, dtype=torch.float64) - margin
-    t0 = frames[0][0]
-    yield t0, x.numpy().copy()
-    prev = frames[0]
+    lo_t, hi_t = (torch.as_tensor(b, dtype=torch.float64) for b in (lo, hi))
+    yield frames[0][0], x.numpy().copy()
+    t_a, (xa, va) = frames[0][0], tensors(frames[0])
     for cur in frames[1:]:
-        dt = cur[0] - prev[0]
-        xa, va = (torch.as_tensor(a, dtype=torch.float64) for a in prev[1:])
-        xb, vb = (torch.as_tensor(a, dtype=torch.float64) for a in cur[1:])
-        u1 = preview_velocity(xa, va, x, h, backend)
-        xm = x + 0.5 * dt * u1
+        dt = cur[0] - t_a
+        xb, vb = tensors(cur)
+        xm = x + 0.5 * dt * preview_velocity(xa, va, x, h, backend)
         u2 = 0.5 * (preview_velocity(xa, va, xm, h, backend)
                     + preview_velocity(xb, vb, xm, h, backend))
         x = torch.minimum(torch.maximum(x + dt * u2, lo_t), hi_t)
         yield cur[0], x.numpy().copy()
-        prev = cur
+        t_a, xa, va = cur[0], xb, vb
 
 
 def _dense_preview(lr_mcap: Path, out: Path, fps: float, until: float, log) -> Path:
@@ -105,7 +104,7 @@ def control_bound(demo: str | Path, h: Sequence[float] = DEFAULT_H, rate: int = 
                   work: str | Path | None = None, log=print) -> dict:
     """The report described in the module docstring, for the demo output ``demo``."""
     from runtime.bench.common import machine
-    from runtime.compare import open_reference, read_frames, run_spacing, tank_box
+    from runtime.compare import compare_runs, open_reference, read_frames, run_spacing, tank_box
     from runtime.replay import open_log
     demo = Path(demo)
     cmp_path = demo / "compare.json"
@@ -133,9 +132,8 @@ def control_bound(demo: str | Path, h: Sequence[float] = DEFAULT_H, rate: int = 
     frames = [(f.time, f.x, f.v) for f in read_frames(dense_path)]
     if any(v is None for _, _, v in frames):
         raise CommandError(f"{dense_path}: /particles has no vx, vy, vz")
-    hr_log = open_log(hr_mcap)
     first = next(read_frames(hr_mcap))
-    s_hr, _ = run_spacing(hr_log, first)
+    s_hr, _ = run_spacing(open_log(hr_mcap), first)
     box = tank_box(dense.log.graph)
     if box is None:
         raise CommandError(f"{lr_mcap}: the preview's graph has no boundary.box_tank")
@@ -158,7 +156,6 @@ def control_bound(demo: str | Path, h: Sequence[float] = DEFAULT_H, rate: int = 
                              "series": {"time": times, "value": values}, "wall_s": wall}
         log(f"oracle h = {hf:g} preview spacings: distance {np.mean(values):.4f} "
             f"({len(values)} frames, {wall:.1f} s)")
-    from runtime.compare import compare_runs
     again = compare_runs(dense_path, {"demo preview": lr_mcap, "HR no control": hr_mcap},
                          self_check=False)["runs"]
     # the demo's HR runs, measured now (compare.json may predate a change of the definition)
@@ -168,9 +165,7 @@ def control_bound(demo: str | Path, h: Sequence[float] = DEFAULT_H, rate: int = 
     runs = {d: {"label": report_in["runs"][d].get("label"), "distance": measured[d]["distance"],
                 "wall_s": report_in["runs"][d].get("wall_s")} for d in hr_runs}
     none = runs.get("hr", {}).get("distance")
-    for o in oracle.values():
-        o["closer_than_uncontrolled"] = (none / o["distance"]) if none and o["distance"] else None
-    for d, r in runs.items():
+    for r in (*oracle.values(), *runs.values()):
         r["closer_than_uncontrolled"] = (none / r["distance"]) if none and r["distance"] else None
     return {
         "demo": str(demo), "scene": report_in.get("scene"), "lr": report_in.get("lr"),
