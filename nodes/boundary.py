@@ -22,7 +22,7 @@ from pydantic import Field, model_validator
 
 from sphgraph.graph import Node, NodeParams, Port
 from sphgraph.nodes import meshes
-from sphgraph.nodes.emitters import mesh_lattice
+from sphgraph.nodes.emitters import lattice_mass, mesh_lattice
 from sphgraph.nodes.errors import NodeError
 from sphgraph.nodes.meshes import MeshParams
 from sphgraph.nodes.search import build_index
@@ -135,9 +135,12 @@ class BoxTank(Node):
 
 
 def lattice_scale(p: Particles) -> float:
-    """m / (rho0 s^3): the emitters' mass makes a lattice sum exactly rho0, so a wall sample
-    of the same cell volume must carry the same correction."""
-    return p.mass / (p.rest_density * p.spacing ** 3)
+    """m / (rho0 s^3) of the cubic lattice of the fluid's spacing: the emitters' mass makes a
+    lattice sum exactly rho0, so a wall sample of the same cell volume must carry the same
+    correction (the cubic lattice's, also when the fluid's box was filled exactly, ``fill:
+    exact``, and its mass is that of a stretched lattice)."""
+    return lattice_mass(p.spacing, p.support, p.rest_density) / (p.rest_density
+                                                                 * p.spacing ** 3)
 
 
 def box_solid_samples(lo: Vec3, hi: Vec3, spacing: float, layers: int):

@@ -7,6 +7,7 @@ particle (Solenthaler & Pajarola 2009 use the same prototype idea for PCISPH's d
 """
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import replace
 from typing import Literal
@@ -23,22 +24,42 @@ from sphgraph.nodes.types import FLOAT, PARTICLES, Particles, Vec3
 
 
 
-def lattice_mass(spacing: float, support: float, rest_density: float) -> float:
-    g = lattice_offsets(spacing, math.ceil(support / spacing))
+@functools.lru_cache(maxsize=64)
+def lattice_mass(spacing: float, support: float, rest_density: float,
+                 stretch: Vec3 = (1.0, 1.0, 1.0)) -> float:
+    """rho0 / sum_k W(x_k) over the lattice around a prototype particle; ``stretch``: the
+    lattice's pitch per axis over the spacing (a box filled exactly, ``fill: exact``)."""
+    g = lattice_offsets(spacing, math.ceil(support / (spacing * min(stretch))))
+    if tuple(stretch) != (1.0, 1.0, 1.0):
+        g = g * torch.tensor(stretch, dtype=torch.float64)
     return rest_density / float(poly6((g * g).sum(-1), support).sum())
 
 
-def lattice_axis_count(a: float, b: float, spacing: float) -> int:
-    """Lattice points along [a, b]: the cells of the spacing that fit (rounding 1e-6 up)."""
+def lattice_axis_count(a: float, b: float, spacing: float, fill: str = "lattice") -> int:
+    """Lattice points along [a, b]: ``lattice``, the cells of the spacing that fit (rounding
+    1e-6 up); ``exact``, the nearest whole number of cells (at least one), stretched to fit."""
+    if fill == "exact":
+        return max(1, round((b - a) / spacing))
     return max(0, int(math.floor((b - a) / spacing + 1e-6)))
 
 
-def lattice_in_box(lo: Vec3, hi: Vec3, spacing: float) -> torch.Tensor:
-    """Cell-centred lattice filling [lo, hi]: points lo + (k + 1/2) spacing (float64)."""
+def box_pitch(lo: Vec3, hi: Vec3, spacing: float, fill: str = "lattice") -> Vec3:
+    """The lattice's pitch per axis over the spacing: 1 for ``lattice``; for ``exact`` the
+    box's length over its cells (within half a spacing of 1 over the box's length)."""
+    if fill != "exact":
+        return (1.0, 1.0, 1.0)
+    return tuple((b - a) / (lattice_axis_count(a, b, spacing, fill) * spacing)
+                 for a, b in zip(lo, hi))
+
+
+def lattice_in_box(lo: Vec3, hi: Vec3, spacing: float, fill: str = "lattice") -> torch.Tensor:
+    """Cell-centred lattice in [lo, hi]: points lo + (k + 1/2) pitch (float64), the pitch the
+    spacing (``lattice``: the box filled to whole cells) or the box's length over its nearest
+    whole number of cells (``exact``: the box filled to its faces)."""
     axes = []
-    for a, b in zip(lo, hi):
-        n = lattice_axis_count(a, b, spacing)
-        axes.append(a + (torch.arange(n, dtype=torch.float64) + 0.5) * spacing)
+    for a, b, f in zip(lo, hi, box_pitch(lo, hi, spacing, fill)):
+        n = lattice_axis_count(a, b, spacing, fill)
+        axes.append(a + (torch.arange(n, dtype=torch.float64) + 0.5) * (spacing * f))
     if any(len(ax) == 0 for ax in axes):
         return torch.zeros((0, 3), dtype=torch.float64)
     return torch.stack(torch.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
@@ -71,6 +92,12 @@ class _Emitter(Node):
         """Two opposite corners of the region the particles fill."""
         raise NotImplementedError
 
+    def pitch(self, spacing: float) -> Vec3:
+        """The lattice's pitch per axis over the spacing (1, 1, 1 but for an exactly filled
+        box): the particle mass comes from a prototype on that lattice, and every particle
+        stands for the volume pitch_x pitch_y pitch_z spacing^3."""
+        return (1.0, 1.0, 1.0)
+
     def static(self, inputs):
         got = static_spacing(self.id, inputs, self.params.spacing)
         if got is None or not (got[0] > 0 and math.isfinite(got[0])):
@@ -93,18 +120,27 @@ class _Emitter(Node):
                 * params.jitter * s
         n = x.shape[0]
         support = params.kernel_factor * s
+        pitch = tuple(self.pitch(s))
         dev, f32 = ctx.device, torch.float32
         return {"particles": Particles(
             x=x.to(device=dev, dtype=f32),
             v=torch.tensor(params.velocity, dtype=f32, device=dev).expand(n, 3).clone(),
             ids=torch.arange(n, dtype=torch.int64, device=dev),
-            mass=lattice_mass(s, support, params.rest_density), spacing=s, support=support,
+            mass=lattice_mass(s, support, params.rest_density, pitch), spacing=s,
+            support=support, cell=None if pitch == (1.0, 1.0, 1.0) else
+            s * math.prod(pitch) ** (1.0 / 3.0),
             rest_density=params.rest_density)}
 
 
 class FluidBoxParams(EmitterParams):
     lo: Vec3 = Field((0.0, 0.0, 0.0), description="lower corner [m]")
     hi: Vec3 = Field((0.1, 0.1, 0.1), description="upper corner [m]")
+    fill: Literal["lattice", "exact"] = Field(
+        "lattice", description="lattice: the cubic lattice of the spacing, as many whole cells "
+        "as fit (a spacing that does not divide the box fills a thinner box: up to one spacing "
+        "short per axis); exact: per axis the nearest whole number of cells, stretched to the "
+        "box's faces (by at most half a spacing over the box), the mass set for the rest "
+        "density on that lattice, so that every resolution holds the box's water")
 
     @model_validator(mode="after")
     def _ordered(self):
@@ -120,10 +156,14 @@ class FluidBox(_Emitter):
 
     @staticmethod
     def count(params, spacing):
-        return math.prod(lattice_axis_count(a, b, spacing) for a, b in zip(params.lo, params.hi))
+        return math.prod(lattice_axis_count(a, b, spacing, params.fill)
+                         for a, b in zip(params.lo, params.hi))
 
     def points(self, s):
-        return lattice_in_box(self.params.lo, self.params.hi, s)
+        return lattice_in_box(self.params.lo, self.params.hi, s, self.params.fill)
+
+    def pitch(self, spacing):
+        return box_pitch(self.params.lo, self.params.hi, spacing, self.params.fill)
 
     def corners(self):
         return [self.params.lo, self.params.hi]
@@ -290,7 +330,7 @@ class Merge(Node):
     def run(self, ctx, particles):
         first = particles[0]
         for other in particles[1:]:
-            for attr in ("spacing", "support", "rest_density", "mass"):
+            for attr in ("spacing", "support", "rest_density", "mass", "cell_side"):
                 a, b = getattr(first, attr), getattr(other, attr)
                 if not math.isclose(a, b, rel_tol=1e-9):
                     raise NodeError(self.id, f"inputs differ in {attr} ({a} vs {b}); "

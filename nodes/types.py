@@ -45,10 +45,19 @@ class Particles:
     rest_density: float      # [kg/m^3]
     time: float = 0.0        # simulated time [s]
     step: int = 0
+    cell: float | None = None  # side of the cube of fluid a particle stands for [m]: None on a
+                               # cubic lattice (the spacing); an exactly filled box's stretched
+                               # cell's volume, cubic-rooted (nodes/emitters.py, fill: exact)
 
     @property
     def n(self) -> int:
         return int(self.x.shape[0])
+
+    @property
+    def cell_side(self) -> float:
+        """The side of the cube of fluid each particle stands for (its rest volume's cube
+        root): the spacing, or ``cell`` when the emitter set one."""
+        return self.spacing if self.cell is None else self.cell
 
     @property
     def device(self) -> torch.device:

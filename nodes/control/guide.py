@@ -129,7 +129,7 @@ class Guide(KeyframeController):
         rate_x = 0.0 if q.position_time is None else \
             -math.expm1(-g * elapsed / q.position_time) / elapsed
         lr, k, alpha = self.guide.at(t, p.x.device)
-        hr = grid.fields(p.x, p.v, p.spacing)
+        hr = grid.fields(p.x, p.v, p.cell_side)
         region = self._region(t, p.x.device)
         length = q.reach or 10.0 * grid.sigma
         c = guide_correction(grid, lr, hr, region, beta, rate_x, length, q.max_speed,

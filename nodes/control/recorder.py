@@ -130,6 +130,6 @@ class KeyframeRecorder(Node):
                 raise NodeError(self.id, f"the guide grid would have {self.grid.cells} cells; "
                                 "use a larger guide_cell", "guide_cell")
         with one_thread():
-            f = self.grid.fields(p.x, p.v, p.spacing)
+            f = self.grid.fields(p.x, p.v, p.cell_side)
         self.guide.write(p.time, guide_message(p.time, p.step, p.spacing, self.grid, f))
         self.guided += 1

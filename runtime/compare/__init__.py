@@ -45,12 +45,13 @@ Definitions
 **Occupancy field.**  For a run with particle spacing ``s`` (from its stored graph: the
 emitters' spacing, through a ``param.resolution`` node when wired; else the median
 nearest-neighbour distance of its first frame) every particle carries the volume
-``V = s^3``, and
+``V = s^3`` (for a box filled exactly, ``fill: exact``, the box's volume over its particle
+count: the stretched cell; :meth:`StoredScene.particle_volume`), and
 
     phi(g) = sum_p (C_p * K_sigma)(g),
     K_sigma(r) = (2 pi sigma^2)^(-3/2) exp(-|r|^2 / (2 sigma^2))
 
-with C_p the indicator of the cube of side s centred on x_p (the fluid the particle stands
+with C_p the indicator of the cube of volume V centred on x_p (the fluid the particle stands
 for), is a smoothed fluid indicator (about 1 inside the fluid, 0 outside, whatever the
 resolution): a lattice that fills a box has exactly the box's field at any spacing.
 (``deposit="point"``: C_p = V delta(x - x_p) instead, the earlier definition.)

@@ -13,7 +13,8 @@ from sphgraph.nodes.topics import PARTICLES_TOPIC
 from sphgraph.runtime.compare.fields import OccupancyGrid, field_distance, region_distance
 from sphgraph.runtime.compare.matching import Keyframe, Matcher, read_keyframes
 from sphgraph.runtime.compare.reading import Frame, iter_frames, open_run, run_path
-from sphgraph.runtime.compare.scene import recorder_thresholds, run_spacing, tank_box
+from sphgraph.runtime.compare.scene import recorder_thresholds, run_particle_volume, \
+    run_spacing, tank_box
 from sphgraph.runtime.errors import CommandError
 
 DEFINITIONS = {
@@ -82,7 +83,8 @@ class Reference:
         self._masks: dict[tuple, torch.Tensor] = {}
         self.volume_mode = "spacing"
         self.deposit = "cube"
-        self.total_volume = len(first.x) * self.spacing ** 3
+        self.volume = run_particle_volume(self.log, self.spacing)
+        self.total_volume = len(first.x) * self.volume
 
     def lookup(self, ns: int) -> int | None:
         for d in (0, -1, 1):
@@ -94,7 +96,7 @@ class Reference:
         if ns not in self._phi:
             if len(self._phi) > 64:
                 self._phi.clear()
-            self._phi[ns] = self.field(self.frames[ns].x, self.spacing ** 3)
+            self._phi[ns] = self.field(self.frames[ns].x, self.volume)
         return self._phi[ns]
 
     def match_mask(self, kf: Keyframe) -> torch.Tensor:
@@ -156,7 +158,7 @@ def compare_one(ref: Reference, path) -> dict[str, Any]:
         if first is None:
             first = f
             spacing, source_s = run_spacing(log, f)
-            vol = spacing ** 3
+            vol = run_particle_volume(log, spacing)
             if ref.volume_mode == "equal" and len(f.x):
                 vol = ref.total_volume / len(f.x)
         ns = ref.lookup(f.ns)

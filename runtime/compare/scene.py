@@ -52,10 +52,10 @@ class StoredScene:
     def of_class(self, kind: type) -> list[Node]:
         return [n for n in self.nodes.values() if isinstance(n, kind)]
 
-    def spacing(self) -> float | None:
-        """The emitters' spacing: their ``spacing`` parameter, or what the ``param.resolution``
-        node wired to their ``spacing`` input gives; the smallest when several; None when it
-        cannot be told (no emitter, or the input fed by another kind of node)."""
+    def emitters(self) -> list[tuple[Node, float]] | None:
+        """Each emitter with its spacing: its ``spacing`` parameter, or what the
+        ``param.resolution`` node wired to its ``spacing`` input gives; None when a spacing
+        cannot be told (the input fed by another kind of node)."""
         found = []
         for nid, n in self.nodes.items():
             if not isinstance(n.params, EmitterParams):
@@ -68,8 +68,32 @@ class StoredScene:
                 if not isinstance(source, Resolution):
                     return None
                 value = source.run(None)[src.partition(".")[2]]   # a pure function of params
-            found.append(float(value))
-        return min(found) if found else None
+            found.append((n, float(value)))
+        return found
+
+    def spacing(self) -> float | None:
+        """The emitters' spacing (the smallest when several); None when it cannot be told (no
+        emitter, or a spacing input fed by another kind of node)."""
+        found = self.emitters()
+        return min(s for _, s in found) if found else None
+
+    def particle_volume(self) -> float | None:
+        """The volume of fluid a particle stands for: what the emitters fill (per emitter its
+        count times its lattice cell, ``pitch_x pitch_y pitch_z s^3``: s^3 on a cubic lattice,
+        the box over its cells for an exactly filled box) over their particle count; None
+        when it cannot be told."""
+        found = self.emitters()
+        if not found:
+            return None
+        cells = [(node, s, math.prod(node.pitch(s)) * s ** 3) for node, s in found]
+        if all(math.prod(node.pitch(s)) == 1.0 for node, s in found):
+            return min(s for _, s in found) ** 3
+        try:
+            counts = [type(node).count(node.params, s) for node, s, _ in cells]
+        except Exception:       # noqa: BLE001 (e.g. a mesh file not found here): cannot tell
+            return None
+        total = sum(n * v for n, (_, _, v) in zip(counts, cells))
+        return total / sum(counts) if sum(counts) else None
 
     def tank(self) -> tuple[list[float], list[float]] | None:
         """(lo, hi) of the first box tank."""
@@ -116,6 +140,13 @@ def nearest_spacing(x: np.ndarray, sample: int = 2000) -> float | None:
     b = torch.cat(best)
     b = b[torch.isfinite(b)]
     return float(b.median()) if len(b) else None
+
+
+def run_particle_volume(log, spacing: float) -> float:
+    """The volume a particle of a run stands for (:meth:`StoredScene.particle_volume`), the
+    spacing cubed when the stored graph cannot tell."""
+    v = StoredScene.read(log.graph).particle_volume()
+    return v if v is not None and v > 0 else spacing ** 3
 
 
 def run_spacing(log, first: Frame | None) -> tuple[float, str]:
