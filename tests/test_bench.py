@@ -84,9 +84,9 @@ def test_a_tiny_validation_run_writes_json_and_the_figures(tmp_path, capsys):
     (sph,) = data["spheric"]
     assert sph["status"] == "ok" and sph["level"] == "low" and sph["spacing"] == 0.1
     assert sph["gauges"]["time"] == pytest.approx([0.0, 0.02, 0.04])
-    # at t = 0 the reservoir gauge reads the column (5 layers of 0.1 m: 0.5 m), the others dry;
-    # the experiment's H4 starts at 0.547 m, H1-H3 dry
-    assert sph["gauges"]["H4"][0] == pytest.approx(0.5, abs=0.01)
+    # at t = 0 the reservoir gauge reads the column, filled exactly to its 0.55 m (6 layers
+    # stretched from 0.1 to 0.0917 m), the others dry; the experiment's H4 starts at 0.547 m
+    assert sph["gauges"]["H4"][0] == pytest.approx(0.55, abs=0.01)
     assert sph["gauges"]["H1"][0] == 0.0
     assert all(math.isfinite(sph["rms"][g]) for g in ("H1", "H2", "H3", "H4"))
     assert (tmp_path / "spheric_low" / "run.mcap").is_file()
