@@ -1,8 +1,9 @@
 """The native guide-grid kernels (nodes/control/native_guide.cpp) against their torch bodies:
 the particles' deposit bit for bit (the same float32 operations in the same order), the
 screened Poisson solve within float32 rounding (its dot products sum in another order) with
-the same iteration count, on random grids and on the grids of a guided run; and
-SPHGRAPH_NATIVE=0 runs the torch path."""
+the same iteration count, the Gaussian smoothing against the grouped convolutions and the
+trilinear sampling against grid_sample within float32 rounding, on random grids and on the
+grids of a guided run; and SPHGRAPH_NATIVE=0 runs the torch path."""
 import pytest
 import torch
 
@@ -101,3 +102,38 @@ def test_native_off_runs_the_torch_path(monkeypatch):
     want = screened_poisson_torch(a, rhs, 0.01, 0.3, 1e-3, 100)
     got = screened_poisson(a, rhs, 0.01, 0.3, 1e-3, 100)
     assert torch.equal(got.psi, want.psi) and got.iterations == want.iterations
+
+
+@pytest.mark.parametrize("sigma_cells", [0.2, 0.5, 1.0, 2.3])
+@pytest.mark.parametrize("shape", [(72, 18, 26), (3, 1, 9), (1, 1, 1)])
+def test_native_smoothing_is_the_convolution(ext, sigma_cells, shape):
+    cell = 0.02
+    grid = GuideGrid((0.0, 0.0, 0.0), cell, shape, sigma_cells * cell, None)
+    f = torch.rand(4, *shape, generator=torch.Generator().manual_seed(len(shape) + shape[0]))
+    f[:, : shape[0] // 2] = 0.0                       # an empty half: the zeros beyond the grid
+    want, got = grid.smooth_torch(f), grid.smooth(f)
+    assert got.shape == want.shape == f.shape
+    assert torch.allclose(got, want, rtol=1e-5, atol=1e-6)
+    if grid.taps("cpu").numel() > 1 and shape[0] > 2:
+        assert not torch.equal(got, f)                # it did smooth
+    # mass is kept away from the faces (normalised taps), lost only through them
+    assert float(got.sum()) <= float(f.sum()) * (1 + 1e-5)
+
+
+@pytest.mark.parametrize("shape", [(72, 18, 26), (5, 1, 7), (2, 2, 2)])
+def test_native_sampling_is_grid_sample(ext, shape):
+    grid = GuideGrid((0.1, -0.2, 0.3), 0.03, shape, 0.03, None)
+    gen = torch.Generator().manual_seed(sum(shape))
+    f = torch.randn(4, *shape, generator=gen)
+    hi = torch.tensor(grid.hi)
+    lo = torch.tensor(grid.lo)
+    # points inside, on the half cell beyond the outermost centres, and outside the grid
+    x = lo - 0.05 + torch.rand(3000, 3, generator=gen) * (hi - lo + 0.1)
+    want, got = grid.sample_torch(f, x), grid.sample(f, x)
+    assert got.shape == want.shape == (3000, 4)
+    # (grid_sample's coordinates go through [-1, 1] and back: float32 rounding of the position)
+    assert torch.allclose(got, want, rtol=1e-4, atol=5e-5)
+    # at the cell centres it is the field itself
+    centres = grid.centres("cpu")
+    assert torch.allclose(grid.sample(f, centres), f.reshape(4, -1).t(), atol=1e-4)
+    assert grid.sample(f, torch.zeros(0, 3)).shape == (0, 4)

@@ -155,15 +155,32 @@ class GuideGrid:
         out.index_add_(0, flat, (wt * vals).reshape(-1, 4))
         return out.t().reshape(4, *self.shape)
 
-    def smooth(self, f: torch.Tensor) -> torch.Tensor:
-        """K_sigma * f for fields (C, nx, ny, nz): separable, normalised, truncated Gaussian,
-        zero beyond the grid."""
+    def taps(self, device) -> torch.Tensor:
+        """The smoothing's 2 r + 1 normalised Gaussian taps (float64), r = ceil(3 sigma /
+        cell)."""
         r = int(math.ceil(TRUNCATE * self.sigma / self.cell))
+        j = torch.arange(-r, r + 1, dtype=torch.float64, device=device) * self.cell
+        g = torch.exp(-0.5 * (j / self.sigma) ** 2)
+        return g / g.sum()
+
+    def smooth(self, f: torch.Tensor) -> torch.Tensor:
+        """K_sigma * f for fields (C, nx, ny, nz) float32: separable, normalised, truncated
+        Gaussian, zero beyond the grid. On the CPU the native kernel (``native_guide.cpp``,
+        float32 rounding apart: 0.83 against 2.95 ms on the obstacle's 34 000-cell grid), else
+        :meth:`smooth_torch`."""
+        ext = native_kernels() if f.device.type == "cpu" else None
+        if ext is None or f.dtype != torch.float32:
+            return self.smooth_torch(f)
+        g = self.taps(f.device)
+        return f if g.numel() == 1 else ext.smooth(f.contiguous(), g.float())
+
+    def smooth_torch(self, f: torch.Tensor) -> torch.Tensor:
+        """:meth:`smooth` as grouped convolutions (any device; the native kernel's
+        reference)."""
+        g = self.taps(f.device).to(f.dtype)
+        r = (g.numel() - 1) // 2
         if r == 0:
             return f
-        j = torch.arange(-r, r + 1, dtype=torch.float64, device=f.device) * self.cell
-        g = torch.exp(-0.5 * (j / self.sigma) ** 2)
-        g = (g / g.sum()).to(f.dtype)
         c = f.shape[0]
         out = f.unsqueeze(0)
         for axis in range(3):
@@ -182,7 +199,17 @@ class GuideGrid:
     # -- grid -> particles --------------------------------------------------------------------
     def sample(self, f: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
         """Trilinear values (N, C) of cell-centred fields f (C, nx, ny, nz) at points x (N, 3);
-        the fields fall to zero over the half cell beyond the outermost centres."""
+        the fields fall to zero over the half cell beyond the outermost centres. On the CPU the
+        native kernel (``native_guide.cpp``, float32 rounding apart), else
+        :meth:`sample_torch`."""
+        ext = native_kernels() if f.device.type == "cpu" else None
+        if ext is None or f.dtype != torch.float32:
+            return self.sample_torch(f, x)
+        return ext.sample(f.contiguous(), x.to(torch.float32).contiguous(), list(self.lo),
+                          float(self.cell))
+
+    def sample_torch(self, f: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+        """:meth:`sample` by ``grid_sample`` (any device; the native kernel's reference)."""
         if x.shape[0] == 0:
             return torch.zeros((0, f.shape[0]), dtype=f.dtype, device=f.device)
         lo = torch.tensor(self.lo, dtype=torch.float32, device=x.device) + 0.5 * self.cell

@@ -1,7 +1,8 @@
 // Native CPU kernels of guided matching's grid (nodes/control/guide_solve.py,
 // nodes/control/guide_grid.py): the screened Poisson solve by Jacobi-preconditioned
-// conjugate gradients, the whole loop in one call, and the particles' deposit on the grid;
-// both on one thread.
+// conjugate gradients, the whole loop in one call, the particles' deposit on the grid, the
+// fields' separable Gaussian smoothing and their trilinear sampling at the particles; all on
+// one thread.
 //
 // The torch path runs each CG iteration as about 25 small tensor operations and three host
 // reads on a grid of some 30 000 cells; here one iteration is a few branch-free passes.
@@ -171,9 +172,118 @@ Tensor deposit(Tensor x, Tensor v, std::vector<double> lo, double cell, double w
   return out;
 }
 
+// K * f for fields f (C, nx, ny, nz): the taps g (2r + 1, normalised, symmetric) along x, then
+// y, then z, zero beyond the grid (GuideGrid.smooth's three grouped convolutions; each output
+// sums its taps in tap order, so it differs from conv3d's by float32 rounding only).
+Tensor smooth(Tensor f, Tensor taps) {
+  TORCH_CHECK(f.dim() == 4 && f.scalar_type() == torch::kFloat && f.device().is_cpu(),
+              "f: (C, nx, ny, nz) float32 on the CPU");
+  TORCH_CHECK(taps.dim() == 1 && taps.size(0) % 2 == 1 && taps.scalar_type() == torch::kFloat,
+              "taps: an odd number of float32 values");
+  taps = taps.contiguous();
+  const int64_t r = taps.size(0) / 2;
+  const float* g = taps.data_ptr<float>();
+  const int64_t C = f.size(0), n[3] = {f.size(1), f.size(2), f.size(3)};
+  Tensor src = f.contiguous().clone();
+  Tensor dst = torch::empty_like(src);
+  std::vector<float> line(n[2] + 2 * r);
+  for (int axis = 0; axis < 3; ++axis) {
+    const float* in = src.data_ptr<float>();
+    float* out = dst.data_ptr<float>();
+    const int64_t len = n[axis];
+    if (axis < 2) {
+      // out[o, p, :] = sum_t g[t] in[o, p + t - r, :], the inner rows contiguous
+      const int64_t inner = axis == 0 ? n[1] * n[2] : n[2];
+      const int64_t outer = axis == 0 ? C : C * n[0];
+      for (int64_t o = 0; o < outer; ++o)
+        for (int64_t p = 0; p < len; ++p) {
+          float* __restrict dp = out + (o * len + p) * inner;
+          std::fill(dp, dp + inner, 0.0f);
+          const int64_t t0 = std::max<int64_t>(0, r - p);
+          const int64_t t1 = std::min<int64_t>(2 * r, r + (len - 1 - p));
+          for (int64_t t = t0; t <= t1; ++t) {
+            const float gt = g[t];
+            const float* __restrict sp = in + (o * len + p + t - r) * inner;
+            for (int64_t q = 0; q < inner; ++q) dp[q] += gt * sp[q];
+          }
+        }
+    } else {
+      // each z line copied between r zeros on either side
+      const int64_t lines = C * n[0] * n[1];
+      for (int64_t l = 0; l < lines; ++l) {
+        std::copy(in + l * len, in + (l + 1) * len, line.begin() + r);
+        float* dp = out + l * len;
+        for (int64_t p = 0; p < len; ++p) {
+          float acc = 0.0f;
+          for (int64_t t = 0; t <= 2 * r; ++t) acc += g[t] * line[p + t];
+          dp[p] = acc;
+        }
+      }
+    }
+    std::swap(src, dst);
+  }
+  return src;
+}
+
+// (N, C): fields f (C, nx, ny, nz) at points x (N, 3) by trilinear interpolation between the
+// cell centres lo + (i + 1/2) cell, zero beyond the outermost centres' neighbours (a corner
+// outside the grid adds nothing): GuideGrid.sample's grid_sample (align_corners, zeros),
+// float32 rounding apart.
+Tensor sample(Tensor f, Tensor x, std::vector<double> lo, double cell) {
+  TORCH_CHECK(f.dim() == 4 && f.scalar_type() == torch::kFloat && f.device().is_cpu(),
+              "f: (C, nx, ny, nz) float32 on the CPU");
+  TORCH_CHECK(x.dim() == 2 && x.size(1) == 3 && x.scalar_type() == torch::kFloat,
+              "x: (N, 3) float32");
+  TORCH_CHECK(lo.size() == 3, "lo: three values");
+  f = f.contiguous();
+  x = x.contiguous();
+  const int64_t C = f.size(0), N = x.size(0), n[3] = {f.size(1), f.size(2), f.size(3)};
+  const int64_t cells = n[0] * n[1] * n[2];
+  Tensor out = torch::zeros({N, C}, f.options());
+  float* o = out.data_ptr<float>();
+  const Tensor last = f.reshape({C, cells}).t().contiguous();   // (cells, C): a corner's values
+  const float* F = last.data_ptr<float>();                     // side by side
+  const float* X = x.data_ptr<float>();
+  const float fcell = static_cast<float>(cell);
+  float first[3];
+  for (int a = 0; a < 3; ++a) first[a] = static_cast<float>(lo[a] + 0.5 * cell);
+  for (int64_t p = 0; p < N; ++p) {
+    int64_t i0[3];
+    float w1[3];
+    for (int a = 0; a < 3; ++a) {
+      const float u = n[a] > 1 ? (X[3 * p + a] - first[a]) / fcell : 0.0f;
+      const float fl = std::floor(u);
+      i0[a] = static_cast<int64_t>(fl);
+      w1[a] = u - fl;
+    }
+    float* op = o + p * C;
+    for (int dx = 0; dx < 2; ++dx) {
+      const int64_t i = i0[0] + dx;
+      if (i < 0 || i >= n[0]) continue;
+      const float wx = dx ? w1[0] : 1.0f - w1[0];
+      for (int dy = 0; dy < 2; ++dy) {
+        const int64_t j = i0[1] + dy;
+        if (j < 0 || j >= n[1]) continue;
+        const float wy = dy ? w1[1] : 1.0f - w1[1];
+        for (int dz = 0; dz < 2; ++dz) {
+          const int64_t k = i0[2] + dz;
+          if (k < 0 || k >= n[2]) continue;
+          const float wt = (wx * wy) * (dz ? w1[2] : 1.0f - w1[2]);
+          const int64_t c = (i * n[1] + j) * n[2] + k;
+          const float* fc = F + c * C;
+          for (int64_t ch = 0; ch < C; ++ch) op[ch] += wt * fc[ch];
+        }
+      }
+    }
+  }
+  return out;
+}
+
 }  // namespace
 
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("screened_poisson", &screened_poisson);
   m.def("deposit", &deposit);
+  m.def("smooth", &smooth);
+  m.def("sample", &sample);
 }
