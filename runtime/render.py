@@ -86,8 +86,7 @@ class Scene:
         self.lo3, self.hi3 = lo3, hi3
         self.n_frames = n_frames
         self.vmax = vmax if vmax > 0 else 1.0
-        corners = np.array([[x, y, z] for x in (lo3[0], hi3[0]) for y in (lo3[1], hi3[1])
-                            for z in (lo3[2], hi3[2])])
+        corners = box_corners(lo3, hi3)
         u, v = corners @ self.right, corners @ self.up
         pad = 0.05 * max(u.max() - u.min(), v.max() - v.min(), 1e-9)
         self.ulim = (u.min() - pad, u.max() + pad)
@@ -161,12 +160,24 @@ def setup_axes(ax, scene: Scene) -> None:
     ax.set_aspect("equal", adjustable="box")
     ax.set_xticks([])
     ax.set_yticks([])
-    c = scene.corners
+    draw_box(ax, scene, scene.corners)
+
+
+def box_corners(lo, hi) -> np.ndarray:
+    """The 8 corners (8, 3) of the box [lo, hi]."""
+    return np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1])
+                     for z in (lo[2], hi[2])], dtype=np.float64)
+
+
+def draw_box(ax, scene: Scene, corners, color: str = "0.8", lw: float = 0.8,
+             zorder: float = 0) -> None:
+    """A box's 12 edges (corners as :func:`box_corners` orders them) as a wire frame."""
+    c = np.asarray(corners, dtype=np.float64)
     for i in range(8):
         for j in range(i + 1, 8):
             if np.count_nonzero(c[i] != c[j]) == 1:
                 seg = c[[i, j]]
-                ax.plot(seg @ scene.right, seg @ scene.up, color="0.8", lw=0.8, zorder=0)
+                ax.plot(seg @ scene.right, seg @ scene.up, color=color, lw=lw, zorder=zorder)
 
 
 def draw_particles(ax, scene: Scene, positions, speed=None, spacing: float | None = None,
@@ -187,9 +198,24 @@ def draw_particles(ax, scene: Scene, positions, speed=None, spacing: float | Non
                       vmax=scene.vmax, s=size_pt ** 2, linewidths=0, zorder=1)
 
 
+FEW_POINTS = 24   # up to this many match points are drawn over the fluid, more behind it
+
+
+def sphere_style(n: int, lw: float = 0.8, alpha: float = 0.75) -> dict[str, float]:
+    """How ``n`` match points are drawn (:func:`draw_spheres`' lw, alpha, zorder): a few as
+    clear outlines over the particles; many (a region tiled with overlapping spheres, as in the
+    shipped control graphs) fainter in proportion and behind the particles, so that they
+    outline the region without hiding the fluid they surround."""
+    if n <= FEW_POINTS:
+        return {"lw": lw, "alpha": alpha, "zorder": 2}
+    return {"lw": min(lw, 0.5), "alpha": max(alpha * FEW_POINTS / n, 0.04), "zorder": 0.5}
+
+
 def draw_spheres(ax, scene: Scene, centers, diameters, colors=None,
-                 default_color=(1.0, 0.3, 0.1), lw: float = 1.2, alpha: float = 1.0) -> None:
-    """Spheres (match points) as circles of their diameter (orthographic: exact outlines)."""
+                 default_color=(1.0, 0.3, 0.1), lw: float = 1.2, alpha: float = 1.0,
+                 zorder: float = 2) -> None:
+    """Spheres (match points) as circles of their diameter (orthographic: exact outlines);
+    ``zorder`` 2 draws them over the particles (at 1), under 1 behind them."""
     from matplotlib.patches import Circle
 
     centers = np.asarray(centers, dtype=np.float64).reshape(-1, 3)
@@ -200,7 +226,7 @@ def draw_spheres(ax, scene: Scene, centers, diameters, colors=None,
             else np.tile(np.asarray(default_color, dtype=np.float64), (len(centers), 1)))
     cu, cv, _ = scene.project(centers)
     for x, y, d, col in zip(cu, cv, diameters, cols):
-        ax.add_patch(Circle((x, y), d / 2.0, fill=False, lw=lw, zorder=2, alpha=alpha,
+        ax.add_patch(Circle((x, y), d / 2.0, fill=False, lw=lw, zorder=zorder, alpha=alpha,
                             edgecolor=tuple(np.clip(col[:3], 0, 1))))
 
 
@@ -216,7 +242,8 @@ def _draw(scene: Scene, pc: PointCloud, spheres: Spheres | None, title: str, mes
         sc = draw_particles(ax, scene, pc.positions, pc.speed)
         fig.colorbar(sc, cax=cax, label="speed [m/s]")
     if spheres is not None and len(spheres):
-        draw_spheres(ax, scene, spheres.centers, spheres.diameters, spheres.colors)
+        draw_spheres(ax, scene, spheres.centers, spheres.diameters, spheres.colors,
+                     **sphere_style(len(spheres), lw=1.2, alpha=1.0))
     ax.set_title(title)
     return fig
 

@@ -353,3 +353,19 @@ def test_side_by_side_writes_the_expected_grid(tmp_path):
     assert red.sum() > 200   # match-point circles
     with pytest.raises(CommandError):
         side_by_side(lr, hrs, [7.0], out)
+
+
+def test_many_match_points_are_drawn_behind_the_fluid_and_obstacles_as_wire_frames():
+    from sphgraph.runtime.render import FEW_POINTS, sphere_style
+    from sphgraph.runtime.compare.scene import StoredScene
+    few, many = sphere_style(FEW_POINTS), sphere_style(10 * FEW_POINTS)
+    assert few["zorder"] > 1 > many["zorder"]          # particles are drawn at zorder 1
+    assert 0 < many["alpha"] < few["alpha"]
+    from sphgraph import graphs
+    graph = json.loads(Path(graphs.path("dam_break_obstacle")).read_text())
+    # the SPHERIC Test 2 box obstacle, as the graph gives it
+    (lo, hi), = StoredScene.read(graph).obstacles()
+    assert lo == pytest.approx([0.6635, 0.0, 0.2985]) and hi == pytest.approx([0.8245, 0.161,
+                                                                                0.7015])
+    splash = json.loads(Path(graphs.path("splash")).read_text())
+    assert StoredScene.read(splash).obstacles() == []

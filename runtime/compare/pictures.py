@@ -10,7 +10,7 @@ import numpy as np
 
 from sphgraph.runtime.compare.matching import read_keyframes
 from sphgraph.runtime.compare.reading import Frame, frame_times, iter_frames, open_run
-from sphgraph.runtime.compare.scene import run_spacing, tank_box
+from sphgraph.runtime.compare.scene import StoredScene, run_spacing, tank_box
 from sphgraph.runtime.errors import CommandError
 
 # the side-by-side layout [px]: row labels, column titles, colour bar, bottom margin, panel
@@ -53,10 +53,11 @@ def side_by_side(lr_path, hr_paths: Mapping[str, Any], times: Sequence[float] | 
     nearest common frame time each, at most one frame interval away, else CommandError;
     default: 4 evenly spaced common frames).  Particles are
     coloured by speed on one scale (colour bar on the right), match points (LR keyframes or
-    /match_points at or before each time) are drawn as circles in every panel, the camera is
+    /match_points at or before each time) are drawn as circles in every panel
+    (:func:`runtime.render.sphere_style`), box obstacles as dark wire frames, the camera is
     fixed from the LR graph's tank (else from the particles' bounding box)."""
-    from sphgraph.runtime.render import VIEWS, Scene, draw_particles, draw_spheres, new_figure, \
-        setup_axes, speed_scale
+    from sphgraph.runtime.render import VIEWS, Scene, box_corners, draw_box, draw_particles, \
+        draw_spheres, new_figure, setup_axes, speed_scale, sphere_style
     if view not in VIEWS:
         raise CommandError(f"unknown view {view!r} (choose from {', '.join(VIEWS)})")
     labels = [lr_label] + [str(k) for k in hr_paths]
@@ -71,6 +72,7 @@ def side_by_side(lr_path, hr_paths: Mapping[str, Any], times: Sequence[float] | 
     spacings = [run_spacing(log, next(iter(d.values()), None))[0] for log, d in zip(logs, data)]
     keyframes = read_keyframes(logs[0])
     box = tank_box(logs[0].graph)
+    obstacles = StoredScene.read(logs[0].graph).obstacles()
     if box is None:
         allx = np.concatenate([f.x for d in data for f in d.values()])
         box = (allx.min(0), allx.max(0))
@@ -95,11 +97,13 @@ def side_by_side(lr_path, hr_paths: Mapping[str, Any], times: Sequence[float] | 
             y0 = 1.0 - (TITLE_H + (r + 1) * ph) / height
             ax = fig.add_axes((x0, y0, pw / width, ph / height))
             setup_axes(ax, scene)
+            for lo, hi in obstacles:        # solid boxes: dark edges, behind the fluid
+                draw_box(ax, scene, box_corners(lo, hi), color="0.35", lw=0.9, zorder=0.6)
             f = data[c].get(ns)
             if f is not None:
                 mappable = draw_particles(ax, scene, f.x, f.speed, spacings[c])
             if kf is not None:
-                draw_spheres(ax, scene, kf.x, 2 * kf.radius, lw=0.8, alpha=0.75)
+                draw_spheres(ax, scene, kf.x, 2 * kf.radius, **sphere_style(len(kf.x)))
             if r == 0:
                 ax.set_title(labels[c], fontsize=12)
             if c == 0:

@@ -19,7 +19,7 @@ from sphgraph.graph.errors import GraphError
 from sphgraph.graph.loader import graph_from_dict
 from sphgraph.graph.node import Node
 from sphgraph.graph.validate import instantiate
-from sphgraph.nodes.boundary import BoxTank
+from sphgraph.nodes.boundary import BoxObstacle, BoxTank
 from sphgraph.nodes.control.recorder import KeyframeRecorder
 from sphgraph.nodes.emitters import EmitterParams
 from sphgraph.nodes.params import Resolution
@@ -102,6 +102,11 @@ class StoredScene:
             return None
         q = tanks[0].params
         return [float(a) for a in q.lo], [float(b) for b in q.hi]
+
+    def obstacles(self) -> list[tuple[list[float], list[float]]]:
+        """(lo, hi) of every box obstacle."""
+        return [([float(a) for a in n.params.lo], [float(b) for b in n.params.hi])
+                for n in self.of_class(BoxObstacle)]
 
     def recorder_thresholds(self) -> tuple[float | None, float | None]:
         """The recorder's sparsity thresholds (c1, c2 of eq 13), None without a recorder."""
