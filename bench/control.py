@@ -30,6 +30,7 @@ import sys
 import time
 from pathlib import Path
 
+from sphgraph.runtime.bench.common import machine
 from sphgraph.runtime.demo import RUNS, SCENES, run_demo
 
 DIVERGENT = ("dam_break_obstacle", "collision", "splash")   # those shipped are run
@@ -105,7 +106,8 @@ def main() -> int:
         report = run_demo(scene, out, lr=args.lr, hr=args.hr, until=args.until,
                           progress=False, sets=args.set,
                           only=args.only.split(",") if args.only else None)
-        result = {"scene": scene, "load_before": os.getloadavg()[0],
+        result = {"scene": scene, "machine": machine(), "sets": list(args.set or []),
+                  "load_before": os.getloadavg()[0],
                   "runs": {d: {k: r.get(k) for k in ("distance", "distance_in_match_points",
                                                      "wall_s", "closer_than_uncontrolled",
                                                      "in_match_points_closer_than_uncontrolled",
