@@ -52,6 +52,15 @@ def box_pitch(lo: Vec3, hi: Vec3, spacing: float, fill: str = "lattice") -> Vec3
                  for a, b in zip(lo, hi))
 
 
+def pitch_cell(spacing: float, pitch: Vec3) -> float | None:
+    """The side of the cube of fluid a particle of a lattice of this pitch (per axis, over the
+    spacing) stands for, the cube root of its cell's volume; None on the cubic lattice (the
+    spacing itself: ``Particles.cell``)."""
+    if tuple(pitch) == (1.0, 1.0, 1.0):
+        return None
+    return spacing * math.prod(pitch) ** (1.0 / 3.0)
+
+
 def lattice_in_box(lo: Vec3, hi: Vec3, spacing: float, fill: str = "lattice") -> torch.Tensor:
     """Cell-centred lattice in [lo, hi]: points lo + (k + 1/2) pitch (float64), the pitch the
     spacing (``lattice``: the box filled to whole cells) or the box's length over its nearest
@@ -127,9 +136,7 @@ class _Emitter(Node):
             v=torch.tensor(params.velocity, dtype=f32, device=dev).expand(n, 3).clone(),
             ids=torch.arange(n, dtype=torch.int64, device=dev),
             mass=lattice_mass(s, support, params.rest_density, pitch), spacing=s,
-            support=support, cell=None if pitch == (1.0, 1.0, 1.0) else
-            s * math.prod(pitch) ** (1.0 / 3.0),
-            rest_density=params.rest_density)}
+            support=support, cell=pitch_cell(s, pitch), rest_density=params.rest_density)}
 
 
 class FluidBoxParams(EmitterParams):

@@ -184,12 +184,15 @@ Tensor smooth(Tensor f, Tensor taps) {
   const int64_t r = taps.size(0) / 2;
   const float* g = taps.data_ptr<float>();
   const int64_t C = f.size(0), n[3] = {f.size(1), f.size(2), f.size(3)};
-  Tensor src = f.contiguous().clone();
-  Tensor dst = torch::empty_like(src);
+  f = f.contiguous();
+  // x: f -> a, y: a -> b, z: b -> a (the input is never written)
+  Tensor a = torch::empty_like(f), b = torch::empty_like(f);
+  const float* passes_in[3] = {f.data_ptr<float>(), a.data_ptr<float>(), b.data_ptr<float>()};
+  float* passes_out[3] = {a.data_ptr<float>(), b.data_ptr<float>(), a.data_ptr<float>()};
   std::vector<float> line(n[2] + 2 * r);
   for (int axis = 0; axis < 3; ++axis) {
-    const float* in = src.data_ptr<float>();
-    float* out = dst.data_ptr<float>();
+    const float* in = passes_in[axis];
+    float* out = passes_out[axis];
     const int64_t len = n[axis];
     if (axis < 2) {
       // out[o, p, :] = sum_t g[t] in[o, p + t - r, :], the inner rows contiguous
@@ -220,9 +223,8 @@ Tensor smooth(Tensor f, Tensor taps) {
         }
       }
     }
-    std::swap(src, dst);
   }
-  return src;
+  return a;
 }
 
 // (N, C): fields f (C, nx, ny, nz) at points x (N, 3) by trilinear interpolation between the

@@ -10,7 +10,7 @@ import numpy as np
 
 from sphgraph.runtime.compare.matching import read_keyframes
 from sphgraph.runtime.compare.reading import Frame, frame_times, iter_frames, open_run
-from sphgraph.runtime.compare.scene import StoredScene, run_spacing, tank_box
+from sphgraph.runtime.compare.scene import StoredScene, run_spacing
 from sphgraph.runtime.errors import CommandError
 
 # the side-by-side layout [px]: row labels, column titles, colour bar, bottom margin, panel
@@ -71,8 +71,8 @@ def side_by_side(lr_path, hr_paths: Mapping[str, Any], times: Sequence[float] | 
     data: list[dict[int, Frame]] = [{f.ns: f for f in iter_frames(log, wanted)} for log in logs]
     spacings = [run_spacing(log, next(iter(d.values()), None))[0] for log, d in zip(logs, data)]
     keyframes = read_keyframes(logs[0])
-    box = tank_box(logs[0].graph)
-    obstacles = StoredScene.read(logs[0].graph).obstacles()
+    stored = StoredScene.read(logs[0].graph)
+    box, obstacles = stored.tank(), stored.obstacles()
     if box is None:
         allx = np.concatenate([f.x for d in data for f in d.values()])
         box = (allx.min(0), allx.max(0))

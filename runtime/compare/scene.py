@@ -21,7 +21,7 @@ from sphgraph.graph.node import Node
 from sphgraph.graph.validate import instantiate
 from sphgraph.nodes.boundary import BoxObstacle, BoxTank
 from sphgraph.nodes.control.recorder import KeyframeRecorder
-from sphgraph.nodes.emitters import EmitterParams
+from sphgraph.nodes.emitters import EmitterParams, pitch_cell
 from sphgraph.nodes.params import Resolution
 from sphgraph.runtime.compare.reading import Frame
 from sphgraph.runtime.errors import CommandError
@@ -79,20 +79,21 @@ class StoredScene:
 
     def particle_volume(self) -> float | None:
         """The volume of fluid a particle stands for: what the emitters fill (per emitter its
-        count times its lattice cell, ``pitch_x pitch_y pitch_z s^3``: s^3 on a cubic lattice,
-        the box over its cells for an exactly filled box) over their particle count; None
-        when it cannot be told."""
+        count times its lattice cell, :func:`nodes.emitters.pitch_cell` cubed: s^3 on a cubic
+        lattice, the box over its cells for an exactly filled box) over their particle count;
+        None when it cannot be told."""
         found = self.emitters()
         if not found:
             return None
-        cells = [(node, s, math.prod(node.pitch(s)) * s ** 3) for node, s in found]
-        if all(math.prod(node.pitch(s)) == 1.0 for node, s in found):
+        cells = [pitch_cell(s, node.pitch(s)) for node, s in found]
+        if all(c is None for c in cells):
             return min(s for _, s in found) ** 3
         try:
-            counts = [type(node).count(node.params, s) for node, s, _ in cells]
+            counts = [type(node).count(node.params, s) for node, s in found]
         except Exception:       # noqa: BLE001 (e.g. a mesh file not found here): cannot tell
             return None
-        total = sum(n * v for n, (_, _, v) in zip(counts, cells))
+        total = sum(n * (s if c is None else c) ** 3
+                    for n, c, (_, s) in zip(counts, cells, found))
         return total / sum(counts) if sum(counts) else None
 
     def tank(self) -> tuple[list[float], list[float]] | None:
