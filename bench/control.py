@@ -43,7 +43,9 @@ def interleaved(scene: str, demo: Path, runs: int, hr: str, until: float, sets: 
     from sphgraph.runtime.demo import GRAPHS, user_sets
     from sphgraph.runtime.session import prepare, run_graph
     graphs = {"hr": GRAPHS / f"{scene}.json", "hr_guided": GRAPHS / f"{scene}_guided.json"}
-    extra = dict(zip(graphs, user_sets(list(graphs.values()), sets)))
+    # the preview's graph too, so that a --set only the preview takes is no error here
+    preview = GRAPHS / f"{scene}_preview.json"
+    extra = dict(zip(graphs, user_sets(list(graphs.values()) + [preview], sets)[:2]))
     own = {"hr": [f"res.level={hr}"],
            "hr_guided": [f"res.level={hr}", f"match.keyframes={demo / 'lr' / 'run.mcap'}"]}
     times: dict[str, list] = {k: [] for k in graphs}

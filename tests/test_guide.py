@@ -81,20 +81,26 @@ def test_region_weights_are_the_points_weights_inside_their_spheres_only():
 
 # -- the correction -------------------------------------------------------------------------
 
-def displaced(d, tau_x=0.1, reach=2.0):
-    g = grid20()
+def displaced(d, tau_x=0.1, reach=2.0, cell=0.01, coarsening=1):
+    n = round(0.2 / cell)
+    g = GuideGrid((0.0, 0.0, 0.0), cell, (n, n, n), 0.01, BOX)
     lr = g.fields(*box((0.05, 0.05, 0.05), (0.15, 0.15, 0.15), 0.01), 0.01)
     x, v = box((0.05, 0.05, 0.05), (0.15, 0.15, 0.15), 0.005, (d, 0.0, 0.0))
     hr = g.fields(x, v, 0.005)
-    c = guide_correction(g, lr, hr, torch.ones(2, 20, 20, 20), 1.0, 1.0 / tau_x, reach, 10.0,
-                         1e-3, 500)
+    c = guide_correction(g, lr, hr, torch.ones(2, n, n, n), 1.0, 1.0 / tau_x, reach, 10.0,
+                         1e-3, 500, coarsening)
     return g, c, x, v
 
 
-@pytest.mark.parametrize("d", [0.002, 0.005, 0.015])
-def test_a_rigidly_displaced_body_gets_the_velocity_that_carries_it_back(d):
-    """Linearised transport: HR displaced by d has e = -d . grad phi, solved by g = -d / tau."""
-    g, c, x, _ = displaced(d)
+@pytest.mark.parametrize("d, cell, coarsening", [(0.002, 0.01, 1), (0.005, 0.01, 1),
+                                                 (0.015, 0.01, 1), (0.005, 0.005, 2),
+                                                 (0.015, 0.005, 2), (0.005, 0.004, 3)])
+def test_a_rigidly_displaced_body_gets_the_velocity_that_carries_it_back(d, cell, coarsening):
+    """Linearised transport: HR displaced by d has e = -d . grad phi, solved by g = -d / tau;
+    the same when the solve runs on the guide grid coarsened by a whole factor (the fields and
+    the gradient on the fine grid; 0.2 m / 0.004 m = 50 cells, coarsened by 3: a partial last
+    coarse cell)."""
+    g, c, x, _ = displaced(d, cell=cell, coarsening=coarsening)
     u = g.sample(c.dv, x)
     assert float(u[:, 0].mean()) == pytest.approx(-d / 0.1, rel=0.05)
     assert float(u[:, 1:].abs().mean()) < 0.01 * d / 0.1

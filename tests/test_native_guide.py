@@ -3,11 +3,16 @@ the particles' deposit bit for bit (the same float32 operations in the same orde
 screened Poisson solve within float32 rounding (its dot products sum in another order) with
 the same iteration count, the Gaussian smoothing against the grouped convolutions and the
 trilinear sampling against grid_sample within float32 rounding, on random grids and on the
-grids of a guided run; and SPHGRAPH_NATIVE=0 runs the torch path."""
+grids of a guided run; the correction's per-cell terms and the whole correction (a coarsened
+solve) against their torch bodies within float32 rounding; the /guide record's decoding bit
+for bit and its errors; and SPHGRAPH_NATIVE=0 runs the torch path."""
+import base64
+
+import numpy as np
 import pytest
 import torch
 
-from sphgraph.nodes.control import guide_grid
+from sphgraph.nodes.control import guide_grid, guide_solve, guide_track
 from sphgraph.nodes.control.guide_grid import GuideGrid
 from sphgraph.nodes.control.guide_solve import screened_poisson, screened_poisson_torch
 from sphgraph.nodes.native_build import GUIDE_KERNELS
@@ -137,3 +142,121 @@ def test_native_sampling_is_grid_sample(ext, shape):
     centres = grid.centres("cpu")
     assert torch.allclose(grid.sample(f, centres), f.reshape(4, -1).t(), atol=1e-4)
     assert grid.sample(f, torch.zeros(0, 3)).shape == (0, 4)
+
+
+def guide_fields(shape, seed):
+    """(lr, hr, w, s): smoothed-looking fields with empty cells (phi below the velocity floor),
+    partly filled ones and full ones, and a region weight falling to zero."""
+    g = torch.Generator().manual_seed(seed)
+
+    def one():
+        phi = (torch.rand(shape, generator=g) * 1.4 - 0.2).clamp(0.0, 1.0)
+        return torch.cat([phi[None], torch.randn(3, *shape, generator=g) * phi])
+
+    w = (torch.rand(shape, generator=g) * 1.5 - 0.25).clamp(0.0, 1.0)
+    return one(), one(), w, (w > 0).float()
+
+
+@pytest.mark.parametrize("shape", [(72, 18, 26), (5, 1, 7), (2, 2, 2)])
+@pytest.mark.parametrize("rate_x", [0.0, 125.0])
+def test_native_correction_terms_are_the_torch_terms(ext, shape, rate_x):
+    lr, hr, w, s = guide_fields(shape, seed=sum(shape))
+    a_t, rhs_t, sums_t = guide_solve.sources_torch(lr, hr, w, rate_x)
+    a_n, rhs_n, sums_n = ext.guide_sources(lr, hr, w, rate_x, guide_solve.A_FLOOR,
+                                           guide_grid.PHI_FLOOR, guide_solve.CHI_FULL)
+    assert torch.equal(a_n, a_t)
+    assert torch.allclose(rhs_n, rhs_t, rtol=1e-6, atol=0.0)
+    assert sums_n == pytest.approx(sums_t, rel=1e-5)
+    grid = GuideGrid((0.0, 0.0, 0.0), 0.0227, shape, 0.0227, None)
+    psi = torch.randn(shape, generator=torch.Generator().manual_seed(7)) * 0.01
+    for p, speed in [(None, 1.0), (psi, 1e3), (psi, 0.3)]:       # none, unclamped, clamped
+        dv_t, big_t = guide_solve.velocity_torch(grid, lr, hr, w, s, p, 0.4, speed)
+        dv_n, big_n = ext.guide_velocity(lr, hr, w, s, torch.empty(0) if p is None else p,
+                                         grid.cell, 0.4, speed, guide_grid.PHI_FLOOR,
+                                         guide_solve.CHI_FULL)
+        assert torch.allclose(dv_n, dv_t, rtol=1e-5, atol=1e-6 * float(dv_t.abs().max()))
+        assert big_n == pytest.approx(big_t, rel=1e-5, abs=1e-12)
+    # and it is the correction: where W = 0 and S = 0 nothing changes; the clamp holds
+    assert not bool(dv_n[:, (w == 0) & (s == 0)].any())
+    assert big_n <= 0.3 * (1 + 1e-6)
+
+
+def test_native_guide_correction_is_the_torch_correction(ext, monkeypatch):
+    shape = (40, 16, 18)
+    lr, hr, w, s = guide_fields(shape, seed=11)
+    grid = GuideGrid((0.0, 0.0, 0.0), 0.0227, shape, 0.0227, None)
+    args = (grid, lr, hr, torch.stack([w, s]), 0.3, 125.0, 0.23, 1.0, 1e-4, 500)
+    got = guide_solve.guide_correction(*args, coarsening=2)
+    monkeypatch.setenv("SPHGRAPH_NATIVE", "0")
+    want = guide_solve.guide_correction(*args, coarsening=2)
+    assert abs(got.iterations - want.iterations) <= 1 and got.converged and want.converged
+    assert torch.allclose(got.dv, want.dv, rtol=1e-3, atol=1e-4 * float(want.dv.abs().max()))
+    assert got.occupancy_error == pytest.approx(want.occupancy_error, rel=1e-5)
+    assert got.velocity_error == pytest.approx(want.velocity_error, rel=1e-5)
+    assert got.max_position_speed == pytest.approx(want.max_position_speed, rel=1e-3)
+
+
+@pytest.mark.parametrize("count", [0, 1, 2, 3, 1000, 260_000])
+def test_native_decoding_is_the_python_decoding_bit_for_bit(ext, count):
+    f = torch.randn(count, generator=torch.Generator().manual_seed(count)) * 300.0
+    f[: count // 3] = 0.0
+    if count > 10:
+        f[5:8] = torch.tensor([65504.0, -1e-7, 6e-8])       # float16's largest and subnormals
+    text = guide_grid.encode(f)
+    want = torch.from_numpy(np.frombuffer(base64.b64decode(text, validate=True),
+                                          dtype="<f2").astype(np.float32))
+    got = ext.decode_half(text, count)
+    assert got.dtype == torch.float32 and torch.equal(got, want)
+    assert torch.equal(guide_grid.decode(text, count), want)
+
+
+@pytest.mark.parametrize("text, count, says", [("AAA", 1, "multiple of 4"),
+                                               ("AAAA", 5, "holds 1 values, the grid 5"),
+                                               ("AAA*AAAA", 3, "alphabet"),
+                                               ("A=AAAAAA", 3, "alphabet")])
+def test_malformed_guide_text_is_a_value_error(ext, text, count, says):
+    with pytest.raises(ValueError, match=says):
+        guide_grid.decode(text, count)
+
+
+@pytest.mark.parametrize("s", [0.0, 0.3, 0.5, 0.97])
+def test_native_hermite_interpolation_is_the_torch_body_bit_for_bit(ext, s):
+    shape = (30, 11, 17)
+    g = torch.Generator().manual_seed(int(s * 100))
+    f0, f1 = torch.rand(4, *shape, generator=g), torch.rand(4, *shape, generator=g)
+    r0, r1 = torch.randn(shape, generator=g) * 40, torch.randn(shape, generator=g) * 40
+    h = 0.01
+    c = [2 * s ** 3 - 3 * s ** 2 + 1, s ** 3 - 2 * s ** 2 + s, -2 * s ** 3 + 3 * s ** 2,
+         s ** 3 - s ** 2, h, 1.0 - s, s]
+    want = guide_track.hermite_torch(f0, r0, f1, r1, c)
+    got = ext.hermite(f0, r0, f1, r1, c)
+    assert torch.equal(got, want)
+    if 0.0 < s < 1.0:
+        assert bool((want[0] == 0).any())          # the clamp at zero occupancy is exercised
+
+
+def test_the_split_kernels_give_the_same_result_at_any_thread_count(ext):
+    """Smoothing, sampling, interpolation and the velocity pass split large grids over torch's
+    threads; each output comes from its own inputs, so one and two threads agree bit for bit."""
+    shape = (90, 40, 44)
+    lr, hr, w, s = guide_fields(shape, seed=5)
+    grid = GuideGrid((0.0, 0.0, 0.0), 0.0227, shape, 0.0227, None)
+    x, _ = particles(20000, seed=9)
+    psi = torch.randn(shape, generator=torch.Generator().manual_seed(3))
+    c = [0.5, 0.125, 0.5, -0.125, 0.01, 0.5, 0.5]
+
+    def run():
+        return (grid.smooth(lr), grid.sample(lr, x), ext.hermite(lr, w, hr, s, c),
+                ext.guide_velocity(lr, hr, w, s, psi, grid.cell, 0.3, 0.5,
+                                   guide_grid.PHI_FLOOR, guide_solve.CHI_FULL)[0])
+
+    n = torch.get_num_threads()
+    try:
+        torch.set_num_threads(1)
+        one = run()
+        torch.set_num_threads(2)
+        two = run()
+    finally:
+        torch.set_num_threads(n)
+    for a, b in zip(one, two):
+        assert torch.equal(a, b)

@@ -32,7 +32,7 @@ from pydantic import Field
 
 from sphgraph.graph import Port
 from sphgraph.nodes.control.controller import KeyframeController, KeyframeParams
-from sphgraph.nodes.control.guide_grid import magnitude, one_thread, region_weights
+from sphgraph.nodes.control.guide_grid import magnitude, grid_threads, region_weights
 from sphgraph.nodes.control.guide_solve import guide_correction
 from sphgraph.nodes.control.guide_track import GuideTrack, track_from_guide_messages
 from sphgraph.nodes.topics import GUIDE_TOPIC
@@ -67,6 +67,10 @@ class GuideParams(KeyframeParams):
     reach: float | None = Field(None, gt=0, description="screening length L of the position "
                                 "term: fluid is moved over about this distance [m] (default "
                                 "10 guide smoothing lengths)")
+    solve_cell: float | None = Field(None, gt=0, description="cell of the position term's "
+                                     "Poisson solve [m]: the guide grid coarsened by the whole "
+                                     "factor nearest solve_cell / guide cell, at least 1 "
+                                     "(default: the preview's spacing)")
     solver_tolerance: float = Field(1e-2, gt=0, lt=1, description="relative residual of the "
                                     "position term's Poisson solve")
     solver_iterations: int = Field(200, ge=1, le=10_000, description="its CG iterations, at "
@@ -90,6 +94,8 @@ class Guide(KeyframeController):
         self.release_after = min(self.release_after, release)
         self.channel = ctx.output.channel("/control/residuals", GUIDE_RESIDUALS,
                                           scalar_series_schema(GUIDE_RESIDUALS, GUIDE_FIELDS))
+        cell = self.guide.grid.cell
+        self.coarsening = max(1, round((self.params.solve_cell or self.guide.spacing) / cell))
         self.region: torch.Tensor | None = None
         self.updates = 0
         self.last: dict | None = None
@@ -116,7 +122,7 @@ class Guide(KeyframeController):
         passed = math.floor(t / q.interval + 1e-9) - math.floor((t - dt.dt) / q.interval + 1e-9)
         if passed <= 0:
             return {"particles": particles}
-        with one_thread():
+        with grid_threads(particles.x.device):
             return {"particles": self.update(particles, passed * q.interval)}
 
     def update(self, p: Particles, elapsed: float) -> Particles:
@@ -133,7 +139,7 @@ class Guide(KeyframeController):
         region = self._region(t, p.x.device)
         length = q.reach or 10.0 * grid.sigma
         c = guide_correction(grid, lr, hr, region, beta, rate_x, length, q.max_speed,
-                             q.solver_tolerance, q.solver_iterations)
+                             q.solver_tolerance, q.solver_iterations, self.coarsening)
         if self.updates == 0 and c.occupancy_error > MISMATCH:
             raise NodeError(self.id, f"{q.keyframes}: the preview's fluid and this run's differ "
                             f"by {c.occupancy_error:.2f} (occupancy, 0 = same, 2 = disjoint) in "
@@ -147,8 +153,7 @@ class Guide(KeyframeController):
                      "occupancy_error": c.occupancy_error, "velocity_error": c.velocity_error,
                      "iterations": c.iterations, "converged": c.converged,
                      "solver_residual": c.residual,
-                     "max_position_speed": float((magnitude(c.position_speed, 0)
-                                                  * region[1]).max()),
+                     "max_position_speed": c.max_position_speed,
                      "particles_in_range": int(in_range.sum()),
                      "max_dv": float(magnitude(dv, -1).max()) if p.n else 0.0}
         self.channel.write(t, self.last)

@@ -64,6 +64,15 @@ def one_thread():
         torch.set_num_threads(n)
 
 
+def grid_threads(device):
+    """The threads of the guide's grid work on ``device``: torch's own where the native kernels
+    do it (one call each, not hundreds of small operations; those that split their work over
+    threads give the same result at any count), else :func:`one_thread`."""
+    if torch.device(device).type != "cpu" or native_kernels() is not None:
+        return contextlib.nullcontext()
+    return one_thread()
+
+
 @dataclass(frozen=True)
 class GuideGrid:
     """Cell-centred grid: cell (i, j, k) has its centre at lo + (i + 1/2, j + 1/2, k + 1/2) cell."""
@@ -281,7 +290,13 @@ def encode(f: torch.Tensor) -> str:
 
 
 def decode(text: str, count: int) -> torch.Tensor:
-    """The inverse of :func:`encode`: ``count`` float32 values (ValueError if the size differs)."""
+    """The inverse of :func:`encode`: ``count`` float32 values (ValueError if the size differs
+    or the text is not base64). By the native kernel where it is built (``native_guide.cpp``:
+    Python's base64 decoder takes about 12 ms for a 260 000-cell frame's momentum on a 2-core
+    VM, a guide update reading one frame every 10 ms of simulated time), else in Python."""
+    ext = native_kernels() if isinstance(text, str) and text.isascii() else None
+    if ext is not None:
+        return ext.decode_half(text, count)
     raw = base64.b64decode(text.encode("ascii"), validate=True)
     if len(raw) != 2 * count:
         raise ValueError(f"a field holds {len(raw) // 2} values, the grid {count}")

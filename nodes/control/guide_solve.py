@@ -32,6 +32,12 @@ weight and S its support (:func:`guide_grid.region_weights`):
 
 Solved by conjugate gradients with a Jacobi preconditioner (float32 fields, float64 dot
 products), from zero every update; on the CPU by the native kernel (``native_guide.cpp``).
+On a guide grid finer than the preview's spacing the solve runs on that grid coarsened by a
+whole factor (:func:`coarsened_screened_poisson`: a and the source averaged over each coarse
+cell, psi interpolated back trilinearly): psi is screened over L, many cells, and is smooth at
+the scale of a coarse cell; the fields, the velocity term and the gradient stay on the fine
+grid. On the obstacle dam break (docs/control.md) the solve at the preview's spacing keeps
+the fine grid's closeness (2.10x against 2.12x) for an eighth of the cells.
 """
 from __future__ import annotations
 
@@ -39,6 +45,7 @@ import math
 from dataclasses import dataclass
 
 import torch
+import torch.nn.functional as F
 
 from sphgraph.nodes.control.guide_grid import PHI_FLOOR, GuideGrid, magnitude, native_kernels
 
@@ -127,6 +134,29 @@ def screened_poisson_torch(a: torch.Tensor, rhs: torch.Tensor, cell: float, leng
     return PoissonResult(x, it, res, res <= tolerance)
 
 
+def coarsened_screened_poisson(a: torch.Tensor, rhs: torch.Tensor, cell: float, factor: int,
+                               length: float, tolerance: float,
+                               max_iterations: int) -> PoissonResult:
+    """:func:`screened_poisson` solved on the grid coarsened by ``factor`` (a whole number):
+    ``a`` and ``rhs`` averaged over each coarse cell (a last, partial coarse cell over the
+    fine cells it holds: the finite-volume form of both sides), psi interpolated trilinearly
+    back to the fine cells' centres (exact for the cell-centred grids of a whole factor).
+    ``factor`` 1 is :func:`screened_poisson` itself."""
+    if factor == 1:
+        return screened_poisson(a, rhs, cell, length, tolerance, max_iterations)
+    shape = a.shape
+
+    def restrict(f):
+        return F.avg_pool3d(f.float()[None, None], factor, ceil_mode=True)[0, 0].contiguous()
+
+    sol = screened_poisson(restrict(a), restrict(rhs), cell * factor, length, tolerance,
+                           max_iterations)
+    psi = F.interpolate(sol.psi[None, None], scale_factor=factor, mode="trilinear",
+                        align_corners=False)[0, 0]
+    psi = psi[:shape[0], :shape[1], :shape[2]].contiguous()
+    return PoissonResult(psi, sol.iterations, sol.residual, sol.converged)
+
+
 def low_pass_velocity(f: torch.Tensor) -> torch.Tensor:
     """u = M / phi (3, nx, ny, nz) where phi >= PHI_FLOOR, else 0."""
     phi = f[0]
@@ -136,7 +166,7 @@ def low_pass_velocity(f: torch.Tensor) -> torch.Tensor:
 @dataclass
 class GuideCorrection:
     dv: torch.Tensor          # (3, nx, ny, nz) the velocity change of one update [m/s]
-    position_speed: torch.Tensor   # (3, nx, ny, nz) g [m/s] (before beta, S)
+    max_position_speed: float  # the largest |g| S [m/s] (g after its clamp, before beta)
     occupancy_error: float    # sum W |e| / sum W phi_LR
     velocity_error: float     # sum W chi phi_HR |u_LR - u_HR| / sum W chi phi_HR [m/s]
     iterations: int
@@ -144,34 +174,72 @@ class GuideCorrection:
     converged: bool
 
 
-def guide_correction(grid: GuideGrid, lr: torch.Tensor, hr: torch.Tensor, region: torch.Tensor,
-                     beta: float, rate_x: float, length: float, max_speed: float,
-                     tolerance: float, max_iterations: int) -> GuideCorrection:
-    """The grid correction of one update (module docstring). ``lr``/``hr``: (4, nx, ny, nz)
-    smoothed fields; ``region``: (W, S); ``beta``: the velocity term's fraction for this update
-    (0 .. 1); ``rate_x`` = 1 / tau_x [1/s] (0: no position term); ``max_speed`` clamps |g|."""
-    w, s = region[0], region[1]
+def sources_torch(lr: torch.Tensor, hr: torch.Tensor, w: torch.Tensor,
+                  rate_x: float) -> tuple[torch.Tensor, torch.Tensor, list[float]]:
+    """The position term's mobility a and source W e rate_x, and the log's sums
+    (sum |W e|, sum W phi_LR, sum W chi phi_HR, sum W chi phi_HR |u_LR - u_HR|): the torch
+    body of the native ``guide_sources``."""
     phi_lr, phi_hr = lr[0], hr[0]
-    u_lr, u_hr = low_pass_velocity(lr), low_pass_velocity(hr)
+    du = low_pass_velocity(lr) - low_pass_velocity(hr)
     chi = (phi_lr / CHI_FULL).clamp(0.0, 1.0)
-    du = u_lr - u_hr
-    e = phi_hr - phi_lr
-    we = w * e
-    ref = float((w * phi_lr).sum())
-    occ = float(we.abs().sum()) / ref if ref > 0 else 0.0
+    we = w * (phi_hr - phi_lr)
     wv = w * chi * phi_hr
-    wsum = float(wv.sum())
-    verr = float((wv * magnitude(du, 0)).sum()) / wsum if wsum > 0 else 0.0
+    a = (0.5 * (phi_hr + phi_lr)).clamp_min(A_FLOOR)
+    sums = [float(we.abs().sum()), float((w * phi_lr).sum()), float(wv.sum()),
+            float((wv * magnitude(du, 0)).sum())]
+    return a, we * rate_x, sums
+
+
+def velocity_torch(grid: GuideGrid, lr: torch.Tensor, hr: torch.Tensor, w: torch.Tensor,
+                   s: torch.Tensor, psi: torch.Tensor | None, beta: float,
+                   max_speed: float) -> tuple[torch.Tensor, float]:
+    """dv = beta [W chi (u_LR - u_HR) + S g] with g = grad psi clamped to ``max_speed`` (none
+    without psi), and the largest |g| S: the torch body of the native ``guide_velocity``."""
+    du = low_pass_velocity(lr) - low_pass_velocity(hr)
+    chi = (lr[0] / CHI_FULL).clamp(0.0, 1.0)
     g = torch.zeros_like(du)
-    it, res, conv = 0, 0.0, True
-    if rate_x > 0:
-        a = (0.5 * (phi_hr + phi_lr)).clamp_min(A_FLOOR)
-        sol = screened_poisson(a, we * rate_x, grid.cell, length, tolerance,
-                               max_iterations)
-        g = grid.gradient(sol.psi).float()
+    if psi is not None:
+        g = grid.gradient(psi).float()
         speed = magnitude(g, 0, keepdim=True)
         g = g * torch.where(speed > max_speed, max_speed / speed.clamp_min(1e-30),
                             torch.ones_like(speed))
-        it, res, conv = sol.iterations, sol.residual, sol.converged
-    dv = beta * (w * chi * du + s * g)
-    return GuideCorrection(dv, g, occ, verr, it, res, conv)
+    largest = float((magnitude(g, 0) * s).max()) if g.numel() else 0.0
+    return beta * (w * chi * du + s * g), largest
+
+
+def guide_correction(grid: GuideGrid, lr: torch.Tensor, hr: torch.Tensor, region: torch.Tensor,
+                     beta: float, rate_x: float, length: float, max_speed: float,
+                     tolerance: float, max_iterations: int,
+                     coarsening: int = 1) -> GuideCorrection:
+    """The grid correction of one update (module docstring). ``lr``/``hr``: (4, nx, ny, nz)
+    smoothed fields; ``region``: (W, S); ``beta``: the velocity term's fraction for this update
+    (0 .. 1); ``rate_x`` = 1 / tau_x [1/s] (0: no position term); ``max_speed`` clamps |g|;
+    ``coarsening``: the position term's solve on the grid coarsened by this whole factor.
+
+    The per-cell terms before and after the solve are two passes of the native kernels on the
+    CPU (``native_guide.cpp``: the torch bodies :func:`sources_torch` and
+    :func:`velocity_torch` as some forty tensor operations over the grid cost 12 ms an update
+    on the obstacle's 260 000 cells; float32 rounding apart, tests/test_native_guide.py)."""
+    ext = native_kernels() if lr.device.type == "cpu" else None
+    lr, hr = lr.float().contiguous(), hr.float().contiguous()
+    w, s = region[0].float().contiguous(), region[1].float().contiguous()
+    if ext is not None:
+        a, rhs, sums = ext.guide_sources(lr, hr, w, float(rate_x), A_FLOOR, PHI_FLOOR, CHI_FULL)
+    else:
+        a, rhs, sums = sources_torch(lr, hr, w, rate_x)
+    occ_sum, ref, wsum, verr_sum = sums
+    occ = occ_sum / ref if ref > 0 else 0.0
+    verr = verr_sum / wsum if wsum > 0 else 0.0
+    psi, it, res, conv = None, 0, 0.0, True
+    if rate_x > 0:
+        sol = coarsened_screened_poisson(a, rhs, grid.cell, coarsening, length, tolerance,
+                                         max_iterations)
+        psi, it, res, conv = sol.psi, sol.iterations, sol.residual, sol.converged
+    if ext is not None:
+        empty = torch.empty(0, dtype=torch.float32)
+        dv, largest = ext.guide_velocity(lr, hr, w, s, empty if psi is None else psi,
+                                         float(grid.cell), float(beta), float(max_speed),
+                                         PHI_FLOOR, CHI_FULL)
+    else:
+        dv, largest = velocity_torch(grid, lr, hr, w, s, psi, beta, max_speed)
+    return GuideCorrection(dv, largest, occ, verr, it, res, conv)

@@ -31,7 +31,7 @@ from dataclasses import dataclass, field
 
 import torch
 
-from sphgraph.nodes.control.guide_grid import GuideGrid, decode, encode
+from sphgraph.nodes.control.guide_grid import GuideGrid, decode, encode, native_kernels
 from sphgraph.nodes.topics import GUIDE_TOPIC
 
 GUIDE_SCHEMA_NAME = "sphgraph.control.Guide"
@@ -105,6 +105,10 @@ class GuideTrack:
     def frame(self, i: int) -> torch.Tensor:
         """Fields (4, nx, ny, nz) float32 of guide frame i, on the CPU (the last few decoded
         are kept: an update reads two neighbouring frames, the next one mostly the same)."""
+        return self._frame(i)[0]
+
+    def _frame(self, i: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """(fields, d phi / dt = -div M) of guide frame i, decoded and differentiated once."""
         if i in self._decoded:
             return self._decoded[i]
         m, n = self.messages[i], self.grid.cells
@@ -117,8 +121,8 @@ class GuideTrack:
         f = torch.cat([phi, mom]).reshape(4, *self.grid.shape)
         if len(self._decoded) >= 4:
             self._decoded.pop(next(iter(self._decoded)))
-        self._decoded[i] = f
-        return f
+        self._decoded[i] = (f, -self.divergence(f[1:]))
+        return self._decoded[i]
 
     def at(self, t: float, device) -> tuple[torch.Tensor, int, float]:
         """(fields at t, k, alpha) for t_{k-1} < t <= t_k, alpha = (t_k - t) / (t_k - t_{k-1})
@@ -133,18 +137,30 @@ class GuideTrack:
         alpha = min(max((t1 - t) / (t1 - t0), 0.0), 1.0)
         if alpha == 0.0 or alpha == 1.0:
             return self.frame(k if alpha == 0.0 else k - 1).to(device), k, alpha
-        f0, f1 = self.frame(k - 1).to(device), self.frame(k).to(device)
+        (f0, r0), (f1, r1) = self._frame(k - 1), self._frame(k)
+        f0, f1, r0, r1 = f0.to(device), f1.to(device), r0.to(device), r1.to(device)
         s, h = 1.0 - alpha, t1 - t0
         h00, h10 = 2 * s ** 3 - 3 * s ** 2 + 1, s ** 3 - 2 * s ** 2 + s
         h01, h11 = -2 * s ** 3 + 3 * s ** 2, s ** 3 - s ** 2
-        phi = (h00 * f0[0] + h01 * f1[0] - h * (h10 * self.divergence(f0[1:])
-                                                 + h11 * self.divergence(f1[1:])))
-        momentum = alpha * f0[1:] + s * f1[1:]
-        return torch.cat([phi.clamp_min(0.0).unsqueeze(0), momentum]), k, alpha
+        coefficients = [h00, h10, h01, h11, h, alpha, s]
+        ext = native_kernels() if f0.device.type == "cpu" else None
+        if ext is not None:     # one pass instead of ten tensor operations (bit for bit)
+            return ext.hermite(f0, r0, f1, r1, coefficients), k, alpha
+        return hermite_torch(f0, r0, f1, r1, coefficients), k, alpha
 
     def divergence(self, m: torch.Tensor) -> torch.Tensor:
         """div M (nx, ny, nz) by central differences (one-sided at the faces)."""
         return sum(torch.gradient(m[a], spacing=self.grid.cell, dim=a)[0] for a in range(3))
+
+
+def hermite_torch(f0: torch.Tensor, r0: torch.Tensor, f1: torch.Tensor, r1: torch.Tensor,
+                  c: list[float]) -> torch.Tensor:
+    """The fields between frames 0 and 1 (module docstring), r the frames' d phi / dt and
+    c = (h00, h10, h01, h11, h, alpha, s): the torch body of the native ``hermite``."""
+    h00, h10, h01, h11, h, alpha, s = c
+    phi = (h00 * f0[0] + h01 * f1[0] + h * (h10 * r0 + h11 * r1))
+    momentum = alpha * f0[1:] + s * f1[1:]
+    return torch.cat([phi.clamp_min(0.0).unsqueeze(0), momentum])
 
 
 def track_from_guide_messages(messages: list[tuple[float, dict]]) -> GuideTrack:

@@ -1,8 +1,11 @@
 // Native CPU kernels of guided matching's grid (nodes/control/guide_solve.py,
 // nodes/control/guide_grid.py): the screened Poisson solve by Jacobi-preconditioned
 // conjugate gradients, the whole loop in one call, the particles' deposit on the grid, the
-// fields' separable Gaussian smoothing and their trilinear sampling at the particles; all on
-// one thread.
+// fields' separable Gaussian smoothing and their trilinear sampling at the particles, the
+// correction's per-cell terms before and after the solve, and the /guide record's decoding.
+// The smoothing, sampling, interpolation and velocity kernels split their cells or particles
+// over torch's threads (each output from its own inputs: the same result at any thread
+// count); the solve, the deposit and the sums run on one thread, in a fixed order.
 //
 // The torch path runs each CG iteration as about 25 small tensor operations and three host
 // reads on a grid of some 30 000 cells; here one iteration is a few branch-free passes.
@@ -12,15 +15,25 @@
 // (|r| / |b| <= tolerance, checked after each update). Sums run in cell order, so the result
 // is deterministic; it differs from the torch path's by float32 rounding only
 // (tests/test_native_guide.py).
+#include <ATen/Parallel.h>
 #include <torch/extension.h>
 
 #include <algorithm>
+#include <array>
+#include <atomic>
+#include <cstdint>
+#include <string>
 #include <cmath>
 #include <vector>
 
 namespace {
 
 using torch::Tensor;
+
+// at::parallel_for's grain for items of ``cost`` operations each: about 32 000 operations a
+// chunk, so a small grid runs on one thread and a large one is split (the kernels that use it
+// write each output from its own inputs only: the result is the same at any thread count)
+int64_t grain(int64_t cost) { return std::max<int64_t>(1, 32768 / std::max<int64_t>(1, cost)); }
 
 // A = -div(a grad) + a / L^2 on the cells, in gather form: (A p)_c = kappa_c p_c +
 // sum over the six faces of c of w_face (p_c - p_neighbour), w = a_face / h^2 and 0 where the
@@ -189,7 +202,6 @@ Tensor smooth(Tensor f, Tensor taps) {
   Tensor a = torch::empty_like(f), b = torch::empty_like(f);
   const float* passes_in[3] = {f.data_ptr<float>(), a.data_ptr<float>(), b.data_ptr<float>()};
   float* passes_out[3] = {a.data_ptr<float>(), b.data_ptr<float>(), a.data_ptr<float>()};
-  std::vector<float> line(n[2] + 2 * r);
   for (int axis = 0; axis < 3; ++axis) {
     const float* in = passes_in[axis];
     float* out = passes_out[axis];
@@ -198,8 +210,9 @@ Tensor smooth(Tensor f, Tensor taps) {
       // out[o, p, :] = sum_t g[t] in[o, p + t - r, :], the inner rows contiguous
       const int64_t inner = axis == 0 ? n[1] * n[2] : n[2];
       const int64_t outer = axis == 0 ? C : C * n[0];
-      for (int64_t o = 0; o < outer; ++o)
-        for (int64_t p = 0; p < len; ++p) {
+      at::parallel_for(0, outer * len, grain(inner * (2 * r + 1)), [&](int64_t b, int64_t e) {
+        for (int64_t row = b; row < e; ++row) {
+          const int64_t o = row / len, p = row % len;
           float* __restrict dp = out + (o * len + p) * inner;
           std::fill(dp, dp + inner, 0.0f);
           const int64_t t0 = std::max<int64_t>(0, r - p);
@@ -210,18 +223,22 @@ Tensor smooth(Tensor f, Tensor taps) {
             for (int64_t q = 0; q < inner; ++q) dp[q] += gt * sp[q];
           }
         }
+      });
     } else {
       // each z line copied between r zeros on either side
       const int64_t lines = C * n[0] * n[1];
-      for (int64_t l = 0; l < lines; ++l) {
-        std::copy(in + l * len, in + (l + 1) * len, line.begin() + r);
-        float* dp = out + l * len;
-        for (int64_t p = 0; p < len; ++p) {
-          float acc = 0.0f;
-          for (int64_t t = 0; t <= 2 * r; ++t) acc += g[t] * line[p + t];
-          dp[p] = acc;
+      at::parallel_for(0, lines, grain(len * (2 * r + 1)), [&](int64_t b, int64_t e) {
+        std::vector<float> line(len + 2 * r, 0.0f);
+        for (int64_t l = b; l < e; ++l) {
+          std::copy(in + l * len, in + (l + 1) * len, line.begin() + r);
+          float* dp = out + l * len;
+          for (int64_t p = 0; p < len; ++p) {
+            float acc = 0.0f;
+            for (int64_t t = 0; t <= 2 * r; ++t) acc += g[t] * line[p + t];
+            dp[p] = acc;
+          }
         }
-      }
+      });
     }
   }
   return a;
@@ -243,13 +260,13 @@ Tensor sample(Tensor f, Tensor x, std::vector<double> lo, double cell) {
   const int64_t cells = n[0] * n[1] * n[2];
   Tensor out = torch::zeros({N, C}, f.options());
   float* o = out.data_ptr<float>();
-  const Tensor last = f.reshape({C, cells}).t().contiguous();   // (cells, C): a corner's values
-  const float* F = last.data_ptr<float>();                     // side by side
+  const float* F = f.data_ptr<float>();
   const float* X = x.data_ptr<float>();
   const float fcell = static_cast<float>(cell);
   float first[3];
   for (int a = 0; a < 3; ++a) first[a] = static_cast<float>(lo[a] + 0.5 * cell);
-  for (int64_t p = 0; p < N; ++p) {
+  at::parallel_for(0, N, grain(8 * C), [&](int64_t b, int64_t e) {
+  for (int64_t p = b; p < e; ++p) {
     int64_t i0[3];
     float w1[3];
     for (int a = 0; a < 3; ++a) {
@@ -272,12 +289,218 @@ Tensor sample(Tensor f, Tensor x, std::vector<double> lo, double cell) {
           if (k < 0 || k >= n[2]) continue;
           const float wt = (wx * wy) * (dz ? w1[2] : 1.0f - w1[2]);
           const int64_t c = (i * n[1] + j) * n[2] + k;
-          const float* fc = F + c * C;
-          for (int64_t ch = 0; ch < C; ++ch) op[ch] += wt * fc[ch];
+          for (int64_t ch = 0; ch < C; ++ch) op[ch] += wt * F[ch * cells + c];
         }
       }
     }
   }
+  });
+  return out;
+}
+
+// u = M / phi where phi >= floor, else 0 (guide_solve.low_pass_velocity), component a of
+// fields f (4, n) at cell c
+inline float low_pass(const float* f, int64_t n, int64_t c, int a, float floor) {
+  const float phi = f[c];
+  return phi >= floor ? f[(a + 1) * n + c] / std::max(phi, floor) : 0.0f;
+}
+
+// The position term's data of one update (guide_solve.guide_correction): the mobility
+// a = max((phi_HR + phi_LR) / 2, a_floor), the source W e rate_x with e = phi_HR - phi_LR, and
+// the sums of the update's log: sum |W e|, sum W phi_LR, sum W chi phi_HR and
+// sum W chi phi_HR |u_LR - u_HR| (float64, in cell order). lr, hr: (4, nx, ny, nz); w: the
+// region's weights (nx, ny, nz); all float32.
+std::tuple<Tensor, Tensor, std::vector<double>> guide_sources(Tensor lr, Tensor hr, Tensor w,
+                                                              double rate_x, double a_floor,
+                                                              double phi_floor,
+                                                              double chi_full) {
+  TORCH_CHECK(lr.dim() == 4 && lr.size(0) == 4 && lr.sizes() == hr.sizes(),
+              "lr, hr: (4, nx, ny, nz)");
+  TORCH_CHECK(w.dim() == 3 && w.sizes() == lr.sizes().slice(1), "w: (nx, ny, nz)");
+  TORCH_CHECK(lr.scalar_type() == torch::kFloat && hr.scalar_type() == torch::kFloat &&
+              w.scalar_type() == torch::kFloat, "float32 fields");
+  lr = lr.contiguous();
+  hr = hr.contiguous();
+  w = w.contiguous();
+  const int64_t n = w.numel();
+  Tensor a = torch::empty_like(w), rhs = torch::empty_like(w);
+  const float *L = lr.data_ptr<float>(), *H = hr.data_ptr<float>(), *W = w.data_ptr<float>();
+  float *A = a.data_ptr<float>(), *R = rhs.data_ptr<float>();
+  const float fa = static_cast<float>(a_floor), fl = static_cast<float>(phi_floor);
+  const float fchi = static_cast<float>(chi_full), rate = static_cast<float>(rate_x);
+  double occ = 0.0, ref = 0.0, wsum = 0.0, verr = 0.0;
+  for (int64_t c = 0; c < n; ++c) {
+    const float pl = L[c], ph = H[c], wc = W[c];
+    A[c] = std::max(0.5f * (ph + pl), fa);
+    const float we = wc * (ph - pl);
+    R[c] = we * rate;
+    occ += std::fabs(we);
+    ref += static_cast<double>(wc * pl);
+    const float chi = std::min(std::max(pl / fchi, 0.0f), 1.0f);
+    const float wv = (wc * chi) * ph;
+    float du2 = 0.0f;
+    for (int k = 0; k < 3; ++k) {
+      const float du = low_pass(L, n, c, k, fl) - low_pass(H, n, c, k, fl);
+      du2 += du * du;
+    }
+    wsum += wv;
+    verr += static_cast<double>(wv * std::sqrt(du2));
+  }
+  return {a, rhs, {occ, ref, wsum, verr}};
+}
+
+// d psi / d axis at cell c by torch.gradient's rule: central differences inside, one-sided
+// at the grid's faces, 0 along an axis of one cell
+inline float gradient_at(const float* psi, int64_t c, int64_t i, int64_t len, int64_t stride,
+                         float cell) {
+  if (len < 2) return 0.0f;
+  if (i == 0) return (psi[c + stride] - psi[c]) / cell;
+  if (i == len - 1) return (psi[c] - psi[c - stride]) / cell;
+  return (psi[c + stride] - psi[c - stride]) / (2.0f * cell);
+}
+
+// The velocity change of one update (guide_solve.guide_correction):
+// dv = beta [W chi (u_LR - u_HR) + S g], g = grad psi with |g| clamped to max_speed (no
+// position term when psi is empty), and the largest |g| S. lr, hr: (4, nx, ny, nz); w, s, psi:
+// (nx, ny, nz); float32.
+std::tuple<Tensor, double> guide_velocity(Tensor lr, Tensor hr, Tensor w, Tensor s,
+                                          Tensor psi, double cell, double beta,
+                                          double max_speed, double phi_floor,
+                                          double chi_full) {
+  TORCH_CHECK(lr.dim() == 4 && lr.size(0) == 4 && lr.sizes() == hr.sizes(),
+              "lr, hr: (4, nx, ny, nz)");
+  TORCH_CHECK(w.sizes() == lr.sizes().slice(1) && s.sizes() == w.sizes(), "w, s: (nx, ny, nz)");
+  const bool position = psi.numel() > 0;
+  TORCH_CHECK(!position || psi.sizes() == w.sizes(), "psi: (nx, ny, nz) or empty");
+  lr = lr.contiguous();
+  hr = hr.contiguous();
+  w = w.contiguous();
+  s = s.contiguous();
+  if (position) psi = psi.contiguous();
+  const int64_t nx = w.size(0), ny = w.size(1), nz = w.size(2), n = w.numel();
+  Tensor dv = torch::empty_like(lr.narrow(0, 0, 3));
+  float* D = dv.data_ptr<float>();
+  const float *L = lr.data_ptr<float>(), *H = hr.data_ptr<float>();
+  const float *W = w.data_ptr<float>(), *S = s.data_ptr<float>();
+  const float* P = position ? psi.data_ptr<float>() : nullptr;
+  const float fl = static_cast<float>(phi_floor), fchi = static_cast<float>(chi_full);
+  const float fb = static_cast<float>(beta), fmax = static_cast<float>(max_speed);
+  const float fcell = static_cast<float>(cell);
+  std::vector<float> plane_largest(nx, 0.0f);   // a max per x plane, then over the planes
+  at::parallel_for(0, nx, grain(40 * ny * nz), [&](int64_t b, int64_t e) {
+  for (int64_t i = b; i < e; ++i) {
+    float& largest = plane_largest[i];
+    for (int64_t j = 0; j < ny; ++j)
+      for (int64_t k = 0; k < nz; ++k) {
+        const int64_t c = (i * ny + j) * nz + k;
+        float g[3] = {0.0f, 0.0f, 0.0f};
+        if (position) {
+          g[0] = gradient_at(P, c, i, nx, ny * nz, fcell);
+          g[1] = gradient_at(P, c, j, ny, nz, fcell);
+          g[2] = gradient_at(P, c, k, nz, 1, fcell);
+          const float speed = std::sqrt((g[0] * g[0] + g[1] * g[1]) + g[2] * g[2]);
+          if (speed > fmax) {
+            const float f = fmax / std::max(speed, 1e-30f);
+            for (float& gk : g) gk *= f;
+          }
+          largest = std::max(largest, std::sqrt((g[0] * g[0] + g[1] * g[1]) + g[2] * g[2])
+                                      * S[c]);
+        }
+        const float wchi = W[c] * std::min(std::max(L[c] / fchi, 0.0f), 1.0f);
+        for (int a = 0; a < 3; ++a) {
+          const float du = low_pass(L, n, c, a, fl) - low_pass(H, n, c, a, fl);
+          D[a * n + c] = fb * (wchi * du + S[c] * g[a]);
+        }
+      }
+  }
+  });
+  float largest = 0.0f;
+  for (const float m : plane_largest) largest = std::max(largest, m);
+  return {dv, static_cast<double>(largest)};
+}
+
+// The guide's fields (4, nx, ny, nz) between two frames (guide_track.GuideTrack.at): phi by
+// cubic Hermite interpolation, max(h00 phi0 + h01 phi1 + h (h10 r0 + h11 r1), 0) with r the
+// frames' d phi / dt, and M = alpha M0 + s M1; c = (h00, h10, h01, h11, h, alpha, s). The
+// torch body's float32 operations in its order (bit for bit).
+Tensor hermite(Tensor f0, Tensor r0, Tensor f1, Tensor r1, std::vector<double> c) {
+  TORCH_CHECK(f0.dim() == 4 && f0.size(0) == 4 && f1.sizes() == f0.sizes(),
+              "f0, f1: (4, nx, ny, nz)");
+  TORCH_CHECK(r0.sizes() == f0.sizes().slice(1) && r1.sizes() == r0.sizes(),
+              "r0, r1: (nx, ny, nz)");
+  TORCH_CHECK(f0.scalar_type() == torch::kFloat && f1.scalar_type() == torch::kFloat &&
+              r0.scalar_type() == torch::kFloat && r1.scalar_type() == torch::kFloat,
+              "float32 fields");
+  TORCH_CHECK(c.size() == 7, "c: seven coefficients");
+  f0 = f0.contiguous();
+  f1 = f1.contiguous();
+  r0 = r0.contiguous();
+  r1 = r1.contiguous();
+  const int64_t n = r0.numel();
+  Tensor out = torch::empty_like(f0);
+  float* o = out.data_ptr<float>();
+  const float *A = f0.data_ptr<float>(), *B = f1.data_ptr<float>();
+  const float *R0 = r0.data_ptr<float>(), *R1 = r1.data_ptr<float>();
+  float k[7];
+  for (int i = 0; i < 7; ++i) k[i] = static_cast<float>(c[i]);
+  at::parallel_for(0, n, grain(8), [&](int64_t b, int64_t e) {
+    for (int64_t q = b; q < e; ++q) {
+      const float phi = (k[0] * A[q] + k[2] * B[q]) + k[4] * (k[1] * R0[q] + k[3] * R1[q]);
+      o[q] = phi < 0.0f ? 0.0f : phi;
+      for (int ch = 1; ch < 4; ++ch) o[ch * n + q] = k[5] * A[ch * n + q] + k[6] * B[ch * n + q];
+    }
+  });
+  return out;
+}
+
+// ``count`` float32 values from the /guide record's encoding: float16 little-endian, base64
+// (guide_grid.decode; Python's base64 decoder takes 12 ms for a 260 000-cell frame's momentum
+// on a 2-core VM, this pass about 1 ms). A malformed text is a ValueError naming what is wrong.
+Tensor decode_half(const std::string& text, int64_t count) {
+  static const auto table = [] {
+    std::array<int8_t, 256> t{};
+    t.fill(-1);
+    const char* alphabet = "ABCDEFGHIJKLMNOPQRSTUVWXYZabcdefghijklmnopqrstuvwxyz0123456789+/";
+    for (int i = 0; i < 64; ++i) t[static_cast<unsigned char>(alphabet[i])] = i;
+    return t;
+  }();
+  const size_t len = text.size();
+  if (len % 4 != 0) throw pybind11::value_error("base64: the text's length is not a multiple of 4");
+  size_t pad = 0;
+  if (len >= 1 && text[len - 1] == '=') ++pad;
+  if (len >= 2 && text[len - 2] == '=') ++pad;
+  const size_t bytes = len / 4 * 3 - pad;
+  if (bytes != static_cast<size_t>(2 * count))
+    throw pybind11::value_error("a field holds " + std::to_string(bytes / 2) +
+                                " values, the grid " + std::to_string(count));
+  std::vector<uint8_t> raw(len / 4 * 3);
+  const unsigned char* t = reinterpret_cast<const unsigned char*>(text.data());
+  std::atomic<bool> bad{false};
+  at::parallel_for(0, static_cast<int64_t>(len / 4), 4096, [&](int64_t b, int64_t e) {
+    for (int64_t q = b; q < e; ++q) {
+      int v[4];
+      for (int k = 0; k < 4; ++k) {
+        const size_t at = 4 * q + k;
+        const bool padding = t[at] == '=' && at >= len - pad;
+        v[k] = padding ? 0 : table[t[at]];
+      }
+      if ((v[0] | v[1] | v[2] | v[3]) < 0) bad = true;
+      const uint32_t word = (v[0] << 18) | (v[1] << 12) | (v[2] << 6) | v[3];
+      raw[3 * q] = static_cast<uint8_t>(word >> 16);
+      raw[3 * q + 1] = static_cast<uint8_t>(word >> 8);
+      raw[3 * q + 2] = static_cast<uint8_t>(word);
+    }
+  });
+  if (bad) throw pybind11::value_error("base64: a character outside the alphabet");
+  Tensor out = torch::empty({count}, torch::kFloat);
+  float* o = out.data_ptr<float>();
+  at::parallel_for(0, count, 8192, [&](int64_t b, int64_t e) {
+    for (int64_t i = b; i < e; ++i) {   // little-endian float16, widened exactly
+      const at::Half h(static_cast<uint16_t>(raw[2 * i] | (raw[2 * i + 1] << 8)),
+                       at::Half::from_bits());
+      o[i] = static_cast<float>(h);
+    }
+  });
   return out;
 }
 
@@ -288,4 +511,8 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("deposit", &deposit);
   m.def("smooth", &smooth);
   m.def("sample", &sample);
+  m.def("guide_sources", &guide_sources);
+  m.def("guide_velocity", &guide_velocity);
+  m.def("decode_half", &decode_half);
+  m.def("hermite", &hermite);
 }

@@ -20,7 +20,7 @@ import torch
 from pydantic import Field
 
 from sphgraph.graph import Node, NodeParams, Port
-from sphgraph.nodes.control.guide_grid import one_thread, region_grid
+from sphgraph.nodes.control.guide_grid import grid_threads, region_grid
 from sphgraph.nodes.control.guide_track import GUIDE_SCHEMA, GUIDE_SCHEMA_NAME, guide_message
 from sphgraph.nodes.control.keyframes import KEYFRAME_SCHEMA, KEYFRAME_SCHEMA_NAME, \
     keyframe_message
@@ -129,7 +129,7 @@ class KeyframeRecorder(Node):
             if self.grid.cells > 50_000_000:
                 raise NodeError(self.id, f"the guide grid would have {self.grid.cells} cells; "
                                 "use a larger guide_cell", "guide_cell")
-        with one_thread():
+        with grid_threads(p.x.device):
             f = self.grid.fields(p.x, p.v, p.cell_side)
         self.guide.write(p.time, guide_message(p.time, p.step, p.spacing, self.grid, f))
         self.guided += 1
