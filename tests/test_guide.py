@@ -127,7 +127,7 @@ def test_the_correction_causes_little_density_rate_inside_the_fluid():
 
 # -- runs -----------------------------------------------------------------------------------
 
-def blob_graph(kind, lo, hi, keyframes=None, solver="solver.dfsph", **guide):
+def blob_graph(kind, lo, hi, keyframes=None, solver="solver.dfsph", record=None, **guide):
     """A cube of fluid at rest in zero gravity in a closed tank; ``kind`` preview (records
     keyframes and the guide) or guided."""
     g = resolved(GRAPHS / f"splash_{'preview' if kind == 'preview' else 'guided'}.json")
@@ -149,7 +149,7 @@ def blob_graph(kind, lo, hi, keyframes=None, solver="solver.dfsph", **guide):
             n["params"] = {"strategy": "points",
                            "points": [{"x": [0.1, 0.1, 0.1], "radius": 0.09, "weight": 1.0}]}
         if n["id"] == "record":
-            n["params"] = {"rate": 200}
+            n["params"] = {"rate": 200, **(record or {})}
         if n["id"] == "particles":
             n["params"]["fps"] = 200
         if n["id"] == "match":
@@ -161,12 +161,15 @@ def centroid_series(path):
     return [(f.time, f.x.astype("float64").mean(0)) for f in read_frames(path)]
 
 
+def run_blob_preview(out, **record):
+    run_graph(blob_graph("preview", (0.06, 0.06, 0.06), (0.14, 0.14, 0.14), record=record),
+              out=out, until=0.25, progress=False)
+    return out / "run.mcap"
+
+
 @pytest.fixture(scope="module")
 def blob_preview(tmp_path_factory):
-    out = tmp_path_factory.mktemp("blob") / "lr"
-    run_graph(blob_graph("preview", (0.06, 0.06, 0.06), (0.14, 0.14, 0.14)), out=out,
-              until=0.25, progress=False)
-    return out / "run.mcap"
+    return run_blob_preview(tmp_path_factory.mktemp("blob") / "lr")
 
 
 @pytest.mark.parametrize("tau_v", [0.0, 0.01])
@@ -176,8 +179,19 @@ def test_a_displaced_blob_is_pulled_back_with_the_analytic_decay(tmp_path, blob_
     updates: s <- s + beta (g - s), g = -e (1 - exp(-dt/tau_x)) / dt, e <- e + dt s (beta = 1
     - exp(-dt / tau_v), 1 for tau_v = 0: then e(t) = e0 exp(-(t - dt) / tau_x) exactly) and
     the blob comes to rest there: no momentum is left and its density stays at rest density."""
+    pulled_back(tmp_path, blob_preview, tau_v)
+
+
+def test_a_displaced_blob_on_half_spacing_guide_cells_is_pulled_back(tmp_path):
+    """The same with the preview's guide on cells of half its spacing: the position term's
+    solve then runs on cells of the spacing (solve_cell's default, coarsened by 2)."""
+    preview = run_blob_preview(tmp_path / "lr", guide_cell=0.005)
+    pulled_back(tmp_path, preview, 0.01)
+
+
+def pulled_back(tmp_path, preview, tau_v):
     d, tau_x, dt = 0.015, 0.04, 0.005
-    g = blob_graph("guided", (0.075, 0.06, 0.06), (0.155, 0.14, 0.14), blob_preview,
+    g = blob_graph("guided", (0.075, 0.06, 0.06), (0.155, 0.14, 0.14), preview,
                    position_time=tau_x, velocity_time=tau_v, ramp=0.0, interval=dt)
     out = tmp_path / "hr"
     res = run_graph(g, sets=["res.level=medium"], out=out, until=0.25, progress=False)

@@ -260,3 +260,17 @@ def test_the_split_kernels_give_the_same_result_at_any_thread_count(ext):
         torch.set_num_threads(n)
     for a, b in zip(one, two):
         assert torch.equal(a, b)
+
+
+@pytest.mark.parametrize("count", [0, 1, 2, 3, 4, 1000, 260_001])
+def test_native_encoding_is_numpy_and_base64_bit_for_bit(ext, count):
+    f = torch.randn(count, generator=torch.Generator().manual_seed(count + 1)) * 300.0
+    if count > 20:   # rounding ties, float16's overflow, largest, subnormals, signed zero
+        f[:12] = torch.tensor([1.0 + 2 ** -11, 1.0 + 3 * 2 ** -11, 70000.0, -1e6, 65504.0,
+                               65519.0, 6e-8, -3e-8, 1e-9, -0.0, 0.0, float("inf")])
+    with np.errstate(over="ignore"):          # 70000 and -1e6 overflow to infinities
+        want = base64.b64encode(f.numpy().astype("<f2").tobytes()).decode("ascii")
+    got = ext.encode_half(f)
+    assert got == want
+    assert guide_grid.encode(f) == want
+    assert torch.equal(guide_grid.decode(got, count), f.half().float())   # the round trip

@@ -439,6 +439,8 @@ def test_reading_a_log_while_it_is_appended_gives_prefixes(tmp_path):
     def writer():
         for i in range(400):
             ch.write(i * 1e-3, {"time": i * 1e-3, "step": i, "pad": "x" * (i % 97)})
+            if i % 50 == 49:
+                time.sleep(0.01)   # so that a reader on a busy machine sees the file mid-way
         done.set()
     th = threading.Thread(target=writer)
     th.start()

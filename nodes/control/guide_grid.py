@@ -285,8 +285,15 @@ def region_weights(grid: GuideGrid, x: torch.Tensor, radius: torch.Tensor,
 # -- the record's encoding ---------------------------------------------------------------------
 
 def encode(f: torch.Tensor) -> str:
-    """float16 little-endian, C order, base64 (the /guide record's fields)."""
-    return base64.b64encode(f.detach().cpu().numpy().astype("<f2").tobytes()).decode("ascii")
+    """float16 little-endian, C order, base64 (the /guide record's fields). By the native
+    kernel where it is built (the same text; numpy's conversion and Python's encoder take about
+    30 ms for a 260 000-cell frame's fields on a 2-core VM, the preview writing one every 10 ms
+    of simulated time), else by numpy and base64."""
+    f = f.detach().cpu()
+    ext = native_kernels() if f.dtype == torch.float32 else None
+    if ext is not None:
+        return ext.encode_half(f)
+    return base64.b64encode(f.numpy().astype("<f2").tobytes()).decode("ascii")
 
 
 def decode(text: str, count: int) -> torch.Tensor:

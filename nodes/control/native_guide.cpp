@@ -453,6 +453,35 @@ Tensor hermite(Tensor f0, Tensor r0, Tensor f1, Tensor r1, std::vector<double> c
   return out;
 }
 
+// The /guide record's encoding of float32 values f: float16 (round to nearest even, as
+// numpy's astype), little-endian, base64 with padding (guide_grid.encode, bit for bit).
+std::string encode_half(Tensor f) {
+  TORCH_CHECK(f.scalar_type() == torch::kFloat && f.device().is_cpu(), "float32 on the CPU");
+  f = f.contiguous();
+  const int64_t count = f.numel();
+  const float* x = f.data_ptr<float>();
+  const int64_t bytes = 2 * count, quads = (bytes + 2) / 3;
+  std::string out(4 * quads, '=');
+  static const char* alphabet =
+      "ABCDEFGHIJKLMNOPQRSTUVWXYZabcdefghijklmnopqrstuvwxyz0123456789+/";
+  auto byte = [&](int64_t b) -> uint32_t {   // byte b of the little-endian float16 stream
+    const uint16_t h = c10::Half(x[b / 2]).x;
+    return b % 2 ? (h >> 8) & 0xff : h & 0xff;
+  };
+  at::parallel_for(0, quads, 4096, [&](int64_t b, int64_t e) {
+    for (int64_t q = b; q < e; ++q) {
+      const int64_t at = 3 * q, left = std::min<int64_t>(3, bytes - at);
+      const uint32_t word = (byte(at) << 16) | (left > 1 ? byte(at + 1) << 8 : 0) |
+                            (left > 2 ? byte(at + 2) : 0);
+      out[4 * q] = alphabet[(word >> 18) & 63];
+      out[4 * q + 1] = alphabet[(word >> 12) & 63];
+      if (left > 1) out[4 * q + 2] = alphabet[(word >> 6) & 63];
+      if (left > 2) out[4 * q + 3] = alphabet[word & 63];
+    }
+  });
+  return out;
+}
+
 // ``count`` float32 values from the /guide record's encoding: float16 little-endian, base64
 // (guide_grid.decode; Python's base64 decoder takes 12 ms for a 260 000-cell frame's momentum
 // on a 2-core VM, this pass about 1 ms). A malformed text is a ValueError naming what is wrong.
@@ -514,5 +543,6 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("guide_sources", &guide_sources);
   m.def("guide_velocity", &guide_velocity);
   m.def("decode_half", &decode_half);
+  m.def("encode_half", &encode_half);
   m.def("hermite", &hermite);
 }
