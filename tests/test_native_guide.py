@@ -237,7 +237,8 @@ def test_native_hermite_interpolation_is_the_torch_body_bit_for_bit(ext, s):
 
 def test_the_split_kernels_give_the_same_result_at_any_thread_count(ext):
     """Smoothing, sampling, interpolation and the velocity pass split large grids over torch's
-    threads; each output comes from its own inputs, so one and two threads agree bit for bit."""
+    threads (each output from its own inputs), the deposit its particles in two fixed halves:
+    one and two threads agree bit for bit."""
     shape = (90, 40, 44)
     lr, hr, w, s = guide_fields(shape, seed=5)
     grid = GuideGrid((0.0, 0.0, 0.0), 0.0227, shape, 0.0227, None)
@@ -247,6 +248,7 @@ def test_the_split_kernels_give_the_same_result_at_any_thread_count(ext):
 
     def run():
         return (grid.smooth(lr), grid.sample(lr, x), ext.hermite(lr, w, hr, s, c),
+                grid.deposit(x, torch.ones_like(x), 0.0323),
                 ext.guide_velocity(lr, hr, w, s, psi, grid.cell, 0.3, 0.5,
                                    guide_grid.PHI_FLOOR, guide_solve.CHI_FULL)[0])
 
@@ -274,3 +276,39 @@ def test_native_encoding_is_numpy_and_base64_bit_for_bit(ext, count):
     assert got == want
     assert guide_grid.encode(f) == want
     assert torch.equal(guide_grid.decode(got, count), f.half().float())   # the round trip
+
+
+@pytest.mark.parametrize("cell", [0.0227, 0.05])
+def test_native_region_weights_are_the_torch_weights(ext, cell):
+    """Overlapping match points of several radii and weights (one of weight 0, one reaching
+    beyond the grid) on the obstacle-like grid: W and S as the radius search gives them."""
+    grid = GuideGrid((0.0, 0.0, 0.0), cell, (40, 12, 20), cell, None)
+    g = torch.Generator().manual_seed(int(cell * 1e4))
+    x = torch.rand(60, 3, generator=g) * torch.tensor([40 * cell, 12 * cell, 20 * cell])
+    x[0] = torch.tensor([-0.05, 0.1, 0.1])
+    radius = 0.05 + torch.rand(60, generator=g) * 0.15
+    weight = torch.rand(60, generator=g)
+    weight[3] = 0.0
+    want = guide_grid.region_weights_torch(grid, x, radius, weight)
+    got = guide_grid.region_weights(grid, x, radius, weight)
+    assert got.shape == want.shape == (2, 40, 12, 20)
+    assert torch.allclose(got, want, rtol=0, atol=1e-6)
+    assert float(want[1].max()) == 1.0 and float((want[0] == 0).float().mean()) > 0.0
+
+
+@pytest.mark.parametrize("shape", [(30, 11, 17), (4, 2, 6), (2, 2, 2)])   # grids: >= 2 a side
+def test_native_frame_decoding_is_the_torch_frame_bit_for_bit(ext, shape, monkeypatch):
+    """A guide frame decoded natively (fields and d phi / dt = -div M in one call) against the
+    Python decoding and torch.gradient's divergence."""
+    from sphgraph.nodes.control.guide_track import guide_message, track_from_guide_messages
+    g = torch.Generator().manual_seed(sum(shape))
+    scale = torch.tensor([1.0, 3.0, -2.0, 1.5]).view(4, 1, 1, 1)
+    fields = torch.rand(4, *shape, generator=g) * scale
+    grid = GuideGrid((0.0, 0.0, 0.0), 0.0227, shape, 0.0227, None)
+    msgs = [(t, guide_message(t, k, 0.045, grid, fields * (1 + k)))
+            for k, t in enumerate([0.0, 0.01])]
+    got = track_from_guide_messages(msgs)._frame(1)
+    monkeypatch.setenv("SPHGRAPH_NATIVE", "0")
+    want = track_from_guide_messages(msgs)._frame(1)
+    assert torch.equal(got[0], want[0]) and torch.equal(got[1], want[1])
+    assert bool(want[1].abs().max() > 0)

@@ -139,7 +139,14 @@ class GuideGrid:
 
     def deposit_torch(self, xd: torch.Tensor, v: torch.Tensor, spacing: float) -> torch.Tensor:
         """:meth:`deposit` as torch operations, of positions already inside the walls (any
-        device; the native kernel's reference)."""
+        device; the native kernel's reference): the particles in two fixed halves, each
+        deposited in order, their grids added (as the native kernel splits them over two
+        threads; the same at any thread count)."""
+        half = xd.shape[0] // 2
+        return (self._deposit_part(xd[:half], v[:half], spacing)
+                + self._deposit_part(xd[half:], v[half:], spacing))
+
+    def _deposit_part(self, xd: torch.Tensor, v: torch.Tensor, spacing: float) -> torch.Tensor:
         dev, f32 = xd.device, torch.float32
         n = torch.tensor(self.shape, device=dev)
         w = spacing / self.cell                                     # cube side in cells
@@ -266,7 +273,21 @@ def region_weights(grid: GuideGrid, x: torch.Tensor, radius: torch.Tensor,
     """(2, nx, ny, nz): W, the largest weight m_i of the match points whose sphere holds the
     cell centre, and S, the same with every weight 1 (where control may act at all). Both fall
     smoothly to 0 over the last min(cell, R_i / 2) of each sphere's radius (smoothstep), so the
-    correction has no step at the region's edge."""
+    correction has no step at the region's edge. On the CPU by the native kernel (one pass
+    over each point's box of cells: 0.2 s -> about 10 ms for the obstacle's 262 000 cells and
+    hundreds of overlapping points), else :func:`region_weights_torch`."""
+    ext = native_kernels() if x.device.type == "cpu" else None
+    if ext is None:
+        return region_weights_torch(grid, x, radius, weight)
+    return ext.region_weights(x.float().contiguous(), radius.float().contiguous(),
+                              weight.float().contiguous(), list(grid.lo), float(grid.cell),
+                              list(grid.shape))
+
+
+def region_weights_torch(grid: GuideGrid, x: torch.Tensor, radius: torch.Tensor,
+                         weight: torch.Tensor) -> torch.Tensor:
+    """:func:`region_weights` by a radius search (any device; the native kernel's
+    reference)."""
     from sphgraph.nodes.control.sampling import point_pairs
     c = grid.centres(x.device)
     pp = point_pairs(x, radius, radius, c)              # (point k, cell p) within R_k

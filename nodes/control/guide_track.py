@@ -112,17 +112,23 @@ class GuideTrack:
         if i in self._decoded:
             return self._decoded[i]
         m, n = self.messages[i], self.grid.cells
+        ext = native_kernels()
         try:
-            phi = decode(m["phi"], n)
-            mom = decode(m["momentum"], 3 * n)
+            texts = m["phi"], m["momentum"]
+            if ext is not None and all(isinstance(t, str) and t.isascii() for t in texts):
+                # one native call: both fields into one buffer and d phi / dt (bit for bit)
+                entry = ext.decode_frame(*texts, list(self.grid.shape), float(self.grid.cell))
+            else:
+                f = torch.cat([decode(texts[0], n), decode(texts[1], 3 * n)])
+                f = f.reshape(4, *self.grid.shape)
+                entry = (f, -self.divergence(f[1:]))
         except (KeyError, TypeError, ValueError) as e:
             raise ValueError(f"guide frame {i} (t = {self.times[i]:.6g} s): malformed "
                              f"({e})") from None
-        f = torch.cat([phi, mom]).reshape(4, *self.grid.shape)
         if len(self._decoded) >= 4:
             self._decoded.pop(next(iter(self._decoded)))
-        self._decoded[i] = (f, -self.divergence(f[1:]))
-        return self._decoded[i]
+        self._decoded[i] = entry
+        return entry
 
     def at(self, t: float, device) -> tuple[torch.Tensor, int, float]:
         """(fields at t, k, alpha) for t_{k-1} < t <= t_k, alpha = (t_k - t) / (t_k - t_{k-1})

@@ -138,7 +138,8 @@ std::tuple<Tensor, int64_t, double> screened_poisson(Tensor a, Tensor rhs, doubl
 
 // (4, nx, ny, nz): phi and M of particles deposited as cubes of side w cells by their exact
 // overlaps with the cells (GuideGrid.deposit's float32 operations in its order: per particle,
-// its K^3 cells in C order, so every cell's sum is the torch path's index_add_ order). x: (N, 3)
+// its K^3 cells in C order, so every cell's sum is the torch path's index_add_ order; the two
+// halves of the particles on two threads, their grids added). x: (N, 3)
 // float32, already clamped inside the walls; lo: the grid's corner; v: (N, 3) float32.
 Tensor deposit(Tensor x, Tensor v, std::vector<double> lo, double cell, double w,
                std::vector<int64_t> shape) {
@@ -150,16 +151,23 @@ Tensor deposit(Tensor x, Tensor v, std::vector<double> lo, double cell, double w
   const int64_t N = x.size(0), cells = shape[0] * shape[1] * shape[2];
   const int K = static_cast<int>(std::ceil(w)) + 1;
   Tensor out = torch::zeros({4, shape[0], shape[1], shape[2]}, x.options());
-  float* o = out.data_ptr<float>();
   const float* X = x.data_ptr<float>();
   const float* V = v.data_ptr<float>();
   const float fcell = static_cast<float>(cell), fw = static_cast<float>(w);
   const float half_w = static_cast<float>(0.5 * w);
   const float flo[3] = {static_cast<float>(lo[0]), static_cast<float>(lo[1]),
                         static_cast<float>(lo[2])};
+  // the particles in two fixed halves, each into its own grid, then summed: the same result at
+  // any thread count (GuideGrid.deposit_torch sums the same halves)
+  Tensor second = torch::zeros_like(out);
+  float* const half_grids[2] = {out.data_ptr<float>(), second.data_ptr<float>()};
+  const int64_t bounds[3] = {0, N / 2, N};
+  at::parallel_for(0, 2, 1, [&](int64_t hb, int64_t he) {
+  for (int64_t half = hb; half < he; ++half) {
+  float* o = half_grids[half];
   std::vector<float> ov(3 * K);
   std::vector<int64_t> id(3 * K);
-  for (int64_t p = 0; p < N; ++p) {
+  for (int64_t p = bounds[half]; p < bounds[half + 1]; ++p) {
     for (int a = 0; a < 3; ++a) {
       const float u = (X[3 * p + a] - flo[a]) / fcell - half_w;
       const float first = std::floor(u);
@@ -182,6 +190,9 @@ Tensor deposit(Tensor x, Tensor v, std::vector<double> lo, double cell, double w
           for (int ch = 0; ch < 4; ++ch) o[ch * cells + flat] += wt * vals[ch];
         }
   }
+  }
+  });
+  out.add_(second);
   return out;
 }
 
@@ -453,6 +464,64 @@ Tensor hermite(Tensor f0, Tensor r0, Tensor f1, Tensor r1, std::vector<double> c
   return out;
 }
 
+// (2, nx, ny, nz) float32: W and S of the match points (x (K, 3), radius (K), weight (K), all
+// float32) on the cell-centred grid (guide_grid.region_weights: for every point, over the cells
+// whose float32 centre lies within its radius, the smoothstep of (R - r) / min(R / 2, cell)
+// times its weight, the largest over the points; in float64, as the torch body). One pass over
+// each point's box of cells instead of a radius search with Gaussian weights.
+Tensor region_weights(Tensor x, Tensor radius, Tensor weight, std::vector<double> lo,
+                      double cell, std::vector<int64_t> shape) {
+  TORCH_CHECK(x.dim() == 2 && x.size(1) == 3 && radius.numel() == x.size(0) &&
+              weight.numel() == x.size(0), "x: (K, 3), radius and weight: (K,)");
+  TORCH_CHECK(x.scalar_type() == torch::kFloat && radius.scalar_type() == torch::kFloat &&
+              weight.scalar_type() == torch::kFloat, "float32");
+  TORCH_CHECK(lo.size() == 3 && shape.size() == 3, "lo and shape: three values");
+  x = x.contiguous();
+  radius = radius.contiguous();
+  weight = weight.contiguous();
+  const int64_t K = x.size(0), cells = shape[0] * shape[1] * shape[2];
+  std::vector<double> W(cells, 0.0), S(cells, 0.0);
+  const float *X = x.data_ptr<float>(), *R = radius.data_ptr<float>();
+  const float* M = weight.data_ptr<float>();
+  // the float32 cell centres along each axis, as GuideGrid.centres rounds them
+  std::vector<double> centre[3];
+  for (int a = 0; a < 3; ++a)
+    for (int64_t i = 0; i < shape[a]; ++i)
+      centre[a].push_back(static_cast<float>(lo[a] + (static_cast<double>(i) + 0.5) * cell));
+  for (int64_t k = 0; k < K; ++k) {
+    const double rk = R[k], wk = M[k], band = std::min(rk * 0.5, cell);
+    int64_t first[3], last[3];
+    for (int a = 0; a < 3; ++a) {
+      const double c = X[3 * k + a];
+      first[a] = std::max<int64_t>(0, static_cast<int64_t>(std::floor((c - rk - lo[a]) / cell
+                                                                        - 0.5)));
+      last[a] = std::min<int64_t>(shape[a] - 1,
+                                  static_cast<int64_t>(std::ceil((c + rk - lo[a]) / cell - 0.5)));
+    }
+    for (int64_t i = first[0]; i <= last[0]; ++i)
+      for (int64_t j = first[1]; j <= last[1]; ++j)
+        for (int64_t l = first[2]; l <= last[2]; ++l) {
+          const double dx = centre[0][i] - static_cast<double>(X[3 * k]);
+          const double dy = centre[1][j] - static_cast<double>(X[3 * k + 1]);
+          const double dz = centre[2][l] - static_cast<double>(X[3 * k + 2]);
+          const double d2 = (dx * dx + dy * dy) + dz * dz;
+          if (!(d2 < rk * rk)) continue;
+          double b = std::min(std::max((rk - std::sqrt(d2)) / band, 0.0), 1.0);
+          b = b * b * (3.0 - 2.0 * b);
+          const int64_t c = (i * shape[1] + j) * shape[2] + l;
+          W[c] = std::max(W[c], b * wk);
+          S[c] = std::max(S[c], wk > 0 ? b : 0.0);
+        }
+  }
+  Tensor out = torch::empty({2, shape[0], shape[1], shape[2]}, torch::kFloat);
+  float* o = out.data_ptr<float>();
+  for (int64_t c = 0; c < cells; ++c) {
+    o[c] = static_cast<float>(W[c]);
+    o[cells + c] = static_cast<float>(S[c]);
+  }
+  return out;
+}
+
 // The /guide record's encoding of float32 values f: float16 (round to nearest even, as
 // numpy's astype), little-endian, base64 with padding (guide_grid.encode, bit for bit).
 std::string encode_half(Tensor f) {
@@ -485,7 +554,48 @@ std::string encode_half(Tensor f) {
 // ``count`` float32 values from the /guide record's encoding: float16 little-endian, base64
 // (guide_grid.decode; Python's base64 decoder takes 12 ms for a 260 000-cell frame's momentum
 // on a 2-core VM, this pass about 1 ms). A malformed text is a ValueError naming what is wrong.
+void decode_half_into(const std::string& text, int64_t count, float* o);
+
 Tensor decode_half(const std::string& text, int64_t count) {
+  Tensor out = torch::empty({count}, torch::kFloat);
+  decode_half_into(text, count, out.data_ptr<float>());
+  return out;
+}
+
+// One guide frame: (fields (4, nx, ny, nz) decoded from the phi and momentum texts,
+// d phi / dt = -div M by torch.gradient's differences: central inside, one-sided at the faces,
+// 0 along an axis of one cell; the axes summed x, y, z as GuideTrack.divergence).
+std::tuple<Tensor, Tensor> decode_frame(const std::string& phi, const std::string& momentum,
+                                        std::vector<int64_t> shape, double cell) {
+  TORCH_CHECK(shape.size() == 3, "shape: three values");
+  const int64_t nx = shape[0], ny = shape[1], nz = shape[2], n = nx * ny * nz;
+  Tensor f = torch::empty({4, nx, ny, nz}, torch::kFloat);
+  float* F = f.data_ptr<float>();
+  decode_half_into(phi, n, F);
+  decode_half_into(momentum, 3 * n, F + n);
+  Tensor rate = torch::empty({nx, ny, nz}, torch::kFloat);
+  float* R = rate.data_ptr<float>();
+  const float h = static_cast<float>(cell);
+  auto d = [&](const float* m, int64_t c, int64_t i, int64_t len, int64_t stride) -> float {
+    if (len < 2) return 0.0f;
+    if (i == 0) return (m[c + stride] - m[c]) / h;
+    if (i == len - 1) return (m[c] - m[c - stride]) / h;
+    return (m[c + stride] - m[c - stride]) / h / 2.0f;
+  };
+  at::parallel_for(0, nx, grain(12 * ny * nz), [&](int64_t b, int64_t e) {
+    for (int64_t i = b; i < e; ++i)
+      for (int64_t j = 0; j < ny; ++j)
+        for (int64_t k = 0; k < nz; ++k) {
+          const int64_t c = (i * ny + j) * nz + k;
+          const float div = (d(F + n, c, i, nx, ny * nz) + d(F + 2 * n, c, j, ny, nz))
+                            + d(F + 3 * n, c, k, nz, 1);
+          R[c] = -div;
+        }
+  });
+  return {f, rate};
+}
+
+void decode_half_into(const std::string& text, int64_t count, float* o) {
   static const auto table = [] {
     std::array<int8_t, 256> t{};
     t.fill(-1);
@@ -521,8 +631,6 @@ Tensor decode_half(const std::string& text, int64_t count) {
     }
   });
   if (bad) throw pybind11::value_error("base64: a character outside the alphabet");
-  Tensor out = torch::empty({count}, torch::kFloat);
-  float* o = out.data_ptr<float>();
   at::parallel_for(0, count, 8192, [&](int64_t b, int64_t e) {
     for (int64_t i = b; i < e; ++i) {   // little-endian float16, widened exactly
       const at::Half h(static_cast<uint16_t>(raw[2 * i] | (raw[2 * i + 1] << 8)),
@@ -530,7 +638,6 @@ Tensor decode_half(const std::string& text, int64_t count) {
       o[i] = static_cast<float>(h);
     }
   });
-  return out;
 }
 
 }  // namespace
@@ -543,6 +650,8 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("guide_sources", &guide_sources);
   m.def("guide_velocity", &guide_velocity);
   m.def("decode_half", &decode_half);
+  m.def("decode_frame", &decode_frame);
   m.def("encode_half", &encode_half);
+  m.def("region_weights", &region_weights);
   m.def("hermite", &hermite);
 }
