@@ -37,6 +37,7 @@ RUNS = (  # (directory, graph suffix, label)
 )
 CONTROLLED = tuple(d for d, suffix, _ in RUNS if suffix)
 RESERVED = ("res.level", "match.keyframes")   # the demo sets these itself
+VELOCITIES = "particles.velocity=true"         # and this, before the user's --set
 
 
 def user_sets(paths: list[Path], sets: list[str]) -> list[list[str]]:
@@ -99,7 +100,9 @@ def run_demo(scene: str, out: str | Path, lr: str = "low", hr: str = "medium",
         if suffix:
             own.append(f"match.keyframes={keyframes}")
         plan.append((d, graphs / f"{scene}{suffix}.json", own, f"{label} ({hr})"))
-    extra = user_sets([path for _, path, _, _ in plan], list(sets or []))
+    # every run logs its particles' velocities (graphs/dam_break_obstacle.json leaves them out
+    # of its 6 s log): the match-point velocity error and the detail figures read them
+    extra = user_sets([path for _, path, _, _ in plan], [VELOCITIES] + list(sets or []))
     preps = [(d, prepare(path, own + more), label)
              for (d, path, own, label), more in zip(plan, extra)]
     end = until if until is not None else preps[0][1].graph.run.end_time

@@ -333,3 +333,14 @@ def test_guided_graphs_add_only_the_guide_to_their_blended_twin():
         dt = {"from": "solver.dt", "to": "match.dt"}      # blended has it when it relaxes
         assert sorted(map(json.dumps, b["edges"])) == sorted(
             map(json.dumps, a["edges"] + ([] if dt in a["edges"] else [dt])))
+
+
+def test_a_coarsening_larger_than_a_side_of_the_grid_is_capped():
+    """A solve coarsened by more cells than the grid has along an axis runs at the grid's
+    smallest side (here 2), and still solves: the flux of a uniform source through a closed
+    box is all screening, psi = -L^2 rhs (uniform a)."""
+    from sphgraph.nodes.control.guide_solve import coarsened_screened_poisson
+    a, rhs = torch.ones(2, 5, 4), torch.full((2, 5, 4), 3.0)
+    sol = coarsened_screened_poisson(a, rhs, 0.01, 3, 0.1, 1e-6, 200)
+    assert sol.converged and sol.psi.shape == (2, 5, 4)
+    assert torch.allclose(sol.psi, torch.full_like(rhs, -3.0 * 0.1 ** 2), rtol=1e-4)

@@ -141,7 +141,8 @@ def coarsened_screened_poisson(a: torch.Tensor, rhs: torch.Tensor, cell: float, 
     ``a`` and ``rhs`` averaged over each coarse cell (a last, partial coarse cell over the
     fine cells it holds: the finite-volume form of both sides), psi interpolated trilinearly
     back to the fine cells' centres (exact for the cell-centred grids of a whole factor).
-    ``factor`` 1 is :func:`screened_poisson` itself."""
+    ``factor`` 1 is :func:`screened_poisson` itself; it is at most the grid's smallest side."""
+    factor = max(1, min(factor, *a.shape))
     if factor == 1:
         return screened_poisson(a, rhs, cell, length, tolerance, max_iterations)
     shape = a.shape
