@@ -10,6 +10,7 @@ from __future__ import annotations
 import torch
 
 from sphgraph.graph import Node, NodeParams, Port
+from sphgraph.nodes import triton_pairs
 from sphgraph.nodes.kernels import poly6_coefficient, poly6_zero
 from sphgraph.nodes.pairs import PairBody, blocked_sum, boundary_pairs, fluid_pairs
 from sphgraph.nodes.types import BOUNDARY, NEIGHBOURS, PARTICLES, SCALAR_FIELD, Boundary, \
@@ -38,12 +39,20 @@ def summation_density(p: Particles, nb: Neighbours, boundary: Boundary | None,
     h = p.support
     c = poly6_coefficient(h)
     _, r = fluid_pairs(p, nb, x)
-    rho = blocked_sum(nb.rows, p.n, POLY6, (r,), (h, p.mass * c), None)
+    triton = triton_pairs.enabled(r.device)       # opt-in (SPHGRAPH_TRITON): nodes/triton_pairs
+    if triton:
+        rho = triton_pairs.poly6_row_sums(nb.rows.offsets, r, h, p.mass * c)
+    else:
+        rho = blocked_sum(nb.rows, p.n, POLY6, (r,), (h, p.mass * c), None)
     rho = rho + p.mass * poly6_zero(h)
     if boundary is not None and nb.bi.numel():
         _, rb = boundary_pairs(p, boundary, nb, x)
-        rho = rho + blocked_sum(nb.wall_rows, p.n, WALL_POLY6, (rb, nb.bj), (boundary.psi, h, c),
-                                None)
+        if triton:
+            rho = rho + triton_pairs.wall_poly6_row_sums(nb.wall_rows.offsets, rb, nb.bj,
+                                                         boundary.psi, h, c)
+        else:
+            rho = rho + blocked_sum(nb.wall_rows, p.n, WALL_POLY6, (rb, nb.bj),
+                                    (boundary.psi, h, c), None)
     return rho
 
 

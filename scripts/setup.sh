@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # Creates .venv and installs sphgraph into it.
-# Usage: scripts/setup.sh [--cluster] [--export] [--studio] [--ray] [--all]
+# Usage: scripts/setup.sh [--cluster] [--export] [--studio] [--ray] [--triton] [--all]
 #   --cluster  also builds torch-cluster from source (5-12 minutes on 2 cores) for its backend.
 #   --export   also installs the extra `export` (plyfile, meshio, pysplashsurf: prebuilt wheels)
 #              for sphgraph export / surface and the output.surface node.
@@ -8,6 +8,8 @@
 #              chromium (apt-get, as root) for the studio's browser test; Playwright's own
 #              browser download is never used.
 #   --ray      also installs Ray (the extra `ray`, about 250 MB) for `sphgraph sweep`.
+#   --triton   also installs Triton (the extra `triton`, about 290 MB): the Triton pair kernels
+#              of the CUDA path, and their interpreter-mode tests.
 #   --all      all of the above (what scripts/test.sh and CI use).
 # torch 2.13.0 (CPU) goes in first, so nothing below can pull a multi-GB CUDA build.
 set -euo pipefail
@@ -21,9 +23,10 @@ for arg in "$@"; do
     --export) EXTRAS="$EXTRAS,export" ;;
     --studio) STUDIO=1; EXTRAS="$EXTRAS,studio,browser-test" ;;
     --ray) EXTRAS="$EXTRAS,ray" ;;
-    --all) CLUSTER=1; STUDIO=1; EXTRAS="$EXTRAS,export,studio,browser-test,ray" ;;
+    --triton) EXTRAS="$EXTRAS,triton" ;;
+    --all) CLUSTER=1; STUDIO=1; EXTRAS="$EXTRAS,export,studio,browser-test,ray,triton" ;;
     *) echo "setup.sh: unknown option $arg (expected --cluster, --export, --studio, --ray," \
-            "--all)" >&2; exit 2 ;;
+            "--triton, --all)" >&2; exit 2 ;;
   esac
 done
 PY=${PYTHON:-python3}

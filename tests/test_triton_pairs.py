@@ -1,0 +1,72 @@
+"""The Triton pair kernels (nodes/triton_pairs.py) in Triton's interpreter, on CPU tensors,
+against the torch path: the summation density's fluid and wall sums on random rows and on a
+settled dam-break block in its tank (float32 rounding apart: the sums run in another order),
+and the density node through them (SPHGRAPH_TRITON=interpret). CI installs Triton (the extra
+``triton``); where it is missing these tests fail rather than pass unseen."""
+import importlib.util
+
+import pytest
+import torch
+
+from sphgraph.nodes import triton_pairs
+from sphgraph.nodes.density import summation_density
+from sphgraph.nodes.kernels import poly6_coefficient
+from tests.helpers import fluid_box, neighbours, tank
+
+
+@pytest.fixture
+def interpret(monkeypatch):
+    # the extra `triton`: a missing install fails here (not imported: Triton must first be
+    # imported with TRITON_INTERPRET=1, which nodes/triton_pairs sets)
+    assert importlib.util.find_spec("triton") is not None, "Triton is not installed"
+    monkeypatch.setenv("SPHGRAPH_TRITON", "interpret")
+    assert triton_pairs.enabled(torch.device("cpu"))
+
+
+@pytest.mark.parametrize("rows, longest", [(1, 0), (7, 3), (200, 90)])
+def test_poly6_rows_are_the_segmented_sum(interpret, rows, longest):
+    g = torch.Generator().manual_seed(rows)
+    count = torch.randint(0, longest + 1, (rows,), generator=g)
+    offsets = torch.cat([torch.zeros(1, dtype=torch.int64), count.cumsum(0)])
+    r = torch.rand(int(offsets[-1]), generator=g) * 0.012
+    h, c = 0.01, 3.7
+    want = torch.zeros(rows).index_add_(
+        0, torch.repeat_interleave(torch.arange(rows), count),
+        (h * h - r * r).clamp_min(0.0) ** 3 * c)
+    got = triton_pairs.poly6_row_sums(offsets, r, h, c)
+    assert torch.allclose(got, want, rtol=1e-5, atol=1e-6 * float(want.abs().max() + 1e-30))
+
+
+def test_the_density_of_a_block_in_its_tank_is_the_torch_density(interpret, monkeypatch):
+    p = fluid_box((0.0, 0.0, 0.0), (0.06, 0.05, 0.04), 0.01)
+    walls = tank(p, (0.0, 0.0, 0.0), (0.1, 0.1, 0.1))
+    nb = neighbours(p, walls)
+    assert nb.bi.numel() > 0
+    got = summation_density(p, nb, walls)
+    monkeypatch.setenv("SPHGRAPH_TRITON", "0")
+    want = summation_density(p, nb, walls)
+    assert torch.allclose(got, want, rtol=1e-5)
+    # and it is the density: rho0 where a particle's neighbourhood is full (fluid and walls),
+    # by the emitters' mass rule, less at the free surface
+    assert float(want.max()) == pytest.approx(p.rest_density, rel=0.05)
+    assert float(want.min()) < 0.8 * p.rest_density
+
+
+def test_wall_rows_weigh_each_sample_by_its_psi(interpret):
+    offsets = torch.tensor([0, 2, 2, 5])
+    r = torch.tensor([0.0, 0.005, 0.002, 0.02, 0.009])
+    bj = torch.tensor([1, 0, 2, 2, 1])
+    psi = torch.tensor([2.0, 3.0, 5.0])
+    h = 0.01
+    c = poly6_coefficient(h)
+    w = (h * h - r * r).clamp_min(0.0) ** 3 * psi[bj] * c
+    want = torch.stack([w[:2].sum(), torch.tensor(0.0), w[2:].sum()])
+    got = triton_pairs.wall_poly6_row_sums(offsets, r, bj, psi, h, c)
+    assert torch.allclose(got, want, rtol=1e-5)
+
+
+def test_off_by_default_and_on_the_cpu(monkeypatch):
+    monkeypatch.delenv("SPHGRAPH_TRITON", raising=False)
+    assert not triton_pairs.enabled(torch.device("cpu"))
+    monkeypatch.setenv("SPHGRAPH_TRITON", "1")        # the CUDA path only
+    assert not triton_pairs.enabled(torch.device("cpu"))
