@@ -59,6 +59,10 @@ class Ctx:
     def warn(self, node_id, message):
         print(f"warning: {node_id}: {message}", file=sys.stderr)
 
+    def reserve(self, node_id, kind, count, param, spacing):
+        """The run's size check (runtime.context.Context.reserve): none here, the sizes are
+        the check's own."""
+
 
 def emit(kind: str, **fields) -> None:
     row = {"check": kind, **fields}
@@ -172,6 +176,41 @@ def check_agreement(device: str, n: int, steps: int, skin: float, budget_s: floa
     return ok
 
 
+def check_triton(device: str, n: int) -> bool:
+    """The Triton density kernels (nodes/triton_pairs.py) against the torch path on the device:
+    the summation density of the check scene, relative error and time of each (fastest of 5).
+    Skipped (reported) without CUDA or without Triton."""
+    import importlib.util
+    if torch.device(device).type != "cuda" or importlib.util.find_spec("triton") is None:
+        emit("triton_density", device=device, skipped="needs CUDA and Triton (the extra triton)")
+        return True
+    ctx, p, b = scene(spacing_for(n), "cpu")
+    dctx = Ctx(device)
+    pd, bd = to(p, b, device)
+    node = NeighbourSearch("nb", NeighbourSearch.Params(skin=0.0))
+    node.setup(dctx)
+    nb = node.run(dctx, pd, bd, None)["neighbours"]
+    dev = torch.device(device)
+    times, values = {}, {}
+    for name, flag in (("torch", "0"), ("triton", "1")):
+        os.environ["SPHGRAPH_TRITON"] = flag
+        best = math.inf
+        for _ in range(5):
+            sync(dev)
+            t = time.perf_counter()
+            values[name] = summation_density(pd, nb, bd)
+            sync(dev)
+            best = min(best, time.perf_counter() - t)
+        times[name] = best
+    os.environ["SPHGRAPH_TRITON"] = "0"
+    err = rel_err(values["triton"], values["torch"])
+    ok = err <= 1e-5
+    emit("triton_density", device=device, particles=pd.n, pairs=nb.pairs, max_rel_err=err,
+         tolerance=1e-5, passed=ok, torch_ms=round(1e3 * times["torch"], 3),
+         triton_ms=round(1e3 * times["triton"], 3))
+    return ok
+
+
 def throughput(device: str, n: int, steps: int, warmup: int, skin: float, budget_s: float):
     dev = torch.device(device)
     t0 = time.perf_counter()
@@ -262,6 +301,11 @@ def main(argv=None) -> int:
     for skin in sorted({args.skin, 0.0}, reverse=True):
         ok &= check_agreement(args.device, args.check_particles, args.check_steps, skin,
                               args.budget / 6)
+    try:
+        ok &= check_triton(args.device, args.check_particles)
+    except Exception as e:   # a device check reports, it does not stop the throughput part
+        ok = False
+        emit("triton_density", device=args.device, error=f"{type(e).__name__}: {e}")
     left = args.budget - (time.perf_counter() - t0)
     try:
         throughput(args.device, args.particles, args.steps, args.warmup, args.skin,
