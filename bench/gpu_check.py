@@ -177,8 +177,9 @@ def check_agreement(device: str, n: int, steps: int, skin: float, budget_s: floa
 
 
 def check_triton(device: str, n: int) -> bool:
-    """The Triton density kernels (nodes/triton_pairs.py) against the torch path on the device:
-    the summation density of the check scene, relative error and time of each (fastest of 5).
+    """The Triton kernels (nodes/triton_pairs.py) against the torch path on the device: the
+    summation density and the pressure acceleration of the check scene, relative error and time
+    of each (fastest of 5).
     Skipped (reported) without CUDA or without Triton."""
     import importlib.util
     if torch.device(device).type != "cuda" or importlib.util.find_spec("triton") is None:
@@ -191,23 +192,30 @@ def check_triton(device: str, n: int) -> bool:
     node.setup(dctx)
     nb = node.run(dctx, pd, bd, None)["neighbours"]
     dev = torch.device(device)
-    times, values = {}, {}
-    for name, flag in (("torch", "0"), ("triton", "1")):
-        os.environ["SPHGRAPH_TRITON"] = flag
-        best = math.inf
-        for _ in range(5):
-            sync(dev)
-            t = time.perf_counter()
-            values[name] = summation_density(pd, nb, bd)
-            sync(dev)
-            best = min(best, time.perf_counter() - t)
-        times[name] = best
-    os.environ["SPHGRAPH_TRITON"] = "0"
-    err = rel_err(values["triton"], values["torch"])
-    ok = err <= 1e-5
-    emit("triton_density", device=device, particles=pd.n, pairs=nb.pairs, max_rel_err=err,
-         tolerance=1e-5, passed=ok, torch_ms=round(1e3 * times["torch"], 3),
-         triton_ms=round(1e3 * times["triton"], 3))
+    rho = summation_density(pd, nb, bd)
+    pressure = 1e3 * (1.0 + pd.x[:, 1])
+    sums = {"density": lambda: summation_density(pd, nb, bd),
+            "pressure": lambda: pressure_acceleration(pd, nb, bd, rho, pressure)}
+    ok = True
+    for what, fn in sums.items():
+        times, values = {}, {}
+        for name, flag in (("torch", "0"), ("triton", "1")):
+            os.environ["SPHGRAPH_TRITON"] = flag
+            best = math.inf
+            for _ in range(5):
+                sync(dev)
+                t = time.perf_counter()
+                values[name] = fn()
+                sync(dev)
+                best = min(best, time.perf_counter() - t)
+            times[name] = best
+        os.environ["SPHGRAPH_TRITON"] = "0"
+        err = rel_err(values["triton"], values["torch"])
+        ok &= err <= 1e-5
+        emit("triton_density" if what == "density" else "triton_pressure", device=device,
+             particles=pd.n, pairs=nb.pairs, max_rel_err=err, tolerance=1e-5,
+             passed=err <= 1e-5, torch_ms=round(1e3 * times["torch"], 3),
+             triton_ms=round(1e3 * times["triton"], 3))
     return ok
 
 

@@ -27,6 +27,7 @@ import torch
 from pydantic import Field
 
 from sphgraph.graph import Node, NodeParams, Port
+from sphgraph.nodes import triton_pairs
 from sphgraph.nodes.errors import InputMismatch
 from sphgraph.nodes.kernels import RADIUS_FLOOR, poly6_coefficient, spiky_gradient_coefficient, \
     spiky_gradient_normalisation, viscosity_laplacian_coefficient
@@ -140,7 +141,13 @@ def pressure_acceleration(p: Particles, nb: Neighbours, boundary: Boundary | Non
     k = spiky_gradient_normalisation(p.spacing, h)
     dpi = pressure * k / (rho * rho)
     dx, r = fluid_pairs(p, nb, x)
-    a = blocked_sum(nb.rows, p.n, PRESSURE, (_axes(dx), r, nb.i, nb.j), (dpi, h, -p.mass), 3)
+    if triton_pairs.enabled(r.device):       # opt-in (SPHGRAPH_TRITON): nodes/triton_pairs
+        a = triton_pairs.pressure_row_sums(nb.rows.offsets, nb.j, dx, r, dpi, h,
+                                           -p.mass * spiky_gradient_coefficient(h),
+                                           RADIUS_FLOOR * h)
+    else:
+        a = blocked_sum(nb.rows, p.n, PRESSURE, (_axes(dx), r, nb.i, nb.j), (dpi, h, -p.mass),
+                        3)
     if boundary is not None and nb.bi.numel():
         dxb, rb = boundary_pairs(p, boundary, nb, x)
         pair_args = (_axes(dxb), rb, nb.bi, nb.bj)

@@ -6,12 +6,14 @@ kernels do one sum in one pass over the receiving particles' rows, as the C++ ke
 program per row, walking its run of the (row-sorted) pair list in blocks of ``BLOCK`` pairs.
 
 What is here: the summation density's two sums (:mod:`nodes.density`: the fluid pairs' poly6
-and the walls' psi-weighted poly6). They are written for Triton's interpreter too
-(``TRITON_INTERPRET=1``), which runs them on CPU tensors: the tests compare them there with
-the torch path (float32 rounding apart: the sums run in another order). They run only when
-asked for, ``SPHGRAPH_TRITON=1`` on a CUDA device (no GPU was available to validate them
-against the torch path on a device; ``bench/gpu_check.sh`` is where that check goes), or
-``SPHGRAPH_TRITON=interpret`` anywhere, through the interpreter (slow: for tests).
+and the walls' psi-weighted poly6) and the fluid pairs' pressure acceleration
+(:func:`nodes.forces.pressure_acceleration`; its wall terms stay torch). They are written for
+Triton's interpreter too (``TRITON_INTERPRET=1``), which runs them on CPU tensors: the tests
+compare them there with the torch path (float32 rounding apart: the sums run in another
+order). They run only when asked for, ``SPHGRAPH_TRITON=1`` on a CUDA device (no GPU was
+available to validate them against the torch path on a device; ``bench/gpu_check.sh`` is
+where that check goes), or ``SPHGRAPH_TRITON=interpret`` anywhere, through the interpreter
+(slow: for tests).
 
 Triton is an optional dependency (the extra ``triton``); without it nothing here is used.
 """
@@ -93,7 +95,34 @@ def _kernels(interpret: bool):
             acc += tl.where(inside, d * d * d * w, 0.0)
         tl.store(out + i, tl.sum(acc, axis=0) * c)
 
-    return poly6_rows, wall_poly6_rows
+    @triton.jit
+    def pressure_rows(offsets, j, dxt, stride, r, dpi, out, h, cs, floor, BLOCK: tl.constexpr):
+        # out[i] = sum over row i's pairs of cs (dpi_i + dpi_j) (h - r)^2 / max(r, floor) dx_ij
+        # (nodes.forces._pressure_body: cs = -m * the spiky gradient's factor)
+        i = tl.program_id(0)
+        start = tl.load(offsets + i)
+        end = tl.load(offsets + i + 1)
+        di = tl.load(dpi + i)
+        ax = tl.zeros([BLOCK], dtype=tl.float32)
+        ay = tl.zeros([BLOCK], dtype=tl.float32)
+        az = tl.zeros([BLOCK], dtype=tl.float32)
+        for k in range(start, end, BLOCK):
+            at = k + tl.arange(0, BLOCK)
+            inside = at < end
+            rk = tl.load(r + at, mask=inside, other=h)
+            jk = tl.load(j + at, mask=inside, other=0)
+            q = tl.maximum(h - rk, 0.0)
+            coef = (di + tl.load(dpi + jk, mask=inside, other=0.0)) * (q * q * cs) \
+                / tl.maximum(rk, floor)
+            coef = tl.where(inside, coef, 0.0)
+            ax += coef * tl.load(dxt + at, mask=inside, other=0.0)
+            ay += coef * tl.load(dxt + stride + at, mask=inside, other=0.0)
+            az += coef * tl.load(dxt + 2 * stride + at, mask=inside, other=0.0)
+        tl.store(out + 3 * i, tl.sum(ax, axis=0))
+        tl.store(out + 3 * i + 1, tl.sum(ay, axis=0))
+        tl.store(out + 3 * i + 2, tl.sum(az, axis=0))
+
+    return poly6_rows, wall_poly6_rows, pressure_rows
 
 
 def _launch(kernel, n: int, offsets: torch.Tensor, *args) -> torch.Tensor:
@@ -117,3 +146,19 @@ def wall_poly6_row_sums(offsets: torch.Tensor, r: torch.Tensor, bj: torch.Tensor
     kernel = _kernels(mode() == "interpret")[1]
     return _launch(kernel, offsets.numel() - 1, offsets, r.float().contiguous(),
                    bj.contiguous(), psi.float().contiguous(), float(h * h), float(c))
+
+
+def pressure_row_sums(offsets: torch.Tensor, j: torch.Tensor, dx: torch.Tensor, r: torch.Tensor,
+                      dpi: torch.Tensor, h: float, c: float, floor: float) -> torch.Tensor:
+    """(n, 3) sum_j c (dpi_i + dpi_j) gradW_spiky(dx_ij) over each row's fluid pairs, with
+    gradW_spiky(dx) = (h - r)^2 / max(r, floor) dx times the kernel's factor folded into ``c``
+    (``dx``: (P, 3), any strides; ``dpi``: p / rho^2 with the gradient's normalisation)."""
+    kernel = _kernels(mode() == "interpret")[2]
+    n = offsets.numel() - 1
+    out = torch.empty((n, 3), dtype=torch.float32, device=offsets.device)
+    if n:
+        dxt = dx.t().float().contiguous()            # (3, P): one row per axis
+        kernel[(n,)](offsets.contiguous(), j.contiguous(), dxt, dxt.shape[1],
+                     r.float().contiguous(), dpi.float().contiguous(), out, float(h), float(c),
+                     float(floor), BLOCK=BLOCK)
+    return out

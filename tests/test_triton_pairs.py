@@ -70,3 +70,21 @@ def test_off_by_default_and_on_the_cpu(monkeypatch):
     assert not triton_pairs.enabled(torch.device("cpu"))
     monkeypatch.setenv("SPHGRAPH_TRITON", "1")        # the CUDA path only
     assert not triton_pairs.enabled(torch.device("cpu"))
+
+
+@pytest.mark.parametrize("walls", [False, True])
+def test_the_pressure_acceleration_is_the_torch_one(interpret, monkeypatch, walls):
+    """The fluid pairs' pressure term through Triton (the walls' terms stay torch), on a block
+    with a pressure that varies from particle to particle."""
+    from sphgraph.nodes.forces import pressure_acceleration
+    p = fluid_box((0.0, 0.0, 0.0), (0.06, 0.05, 0.04), 0.01)
+    b = tank(p, (0.0, 0.0, 0.0), (0.1, 0.1, 0.1)) if walls else None
+    nb = neighbours(p, b)
+    monkeypatch.setenv("SPHGRAPH_TRITON", "0")
+    rho = summation_density(p, nb, b)
+    pressure = 1e3 * (1.0 + p.x[:, 1] * 7.0 + torch.sin(40.0 * p.x[:, 0]))
+    want = pressure_acceleration(p, nb, b, rho, pressure)
+    monkeypatch.setenv("SPHGRAPH_TRITON", "interpret")
+    got = pressure_acceleration(p, nb, b, rho, pressure)
+    scale = float(want.norm(dim=-1).max())
+    assert scale > 0 and float((got - want).norm(dim=-1).max()) <= 1e-5 * scale
