@@ -64,8 +64,9 @@ def _kernels(interpret: bool):
     tl = triton.language
 
     @triton.jit
-    def poly6_rows(offsets, r, out, h2, c, BLOCK: tl.constexpr):
-        # out[i] = c sum over row i's pairs of (h^2 - r^2)^3, r < h (nodes.density._poly6_body)
+    def poly6_rows(offsets, r, bj, psi, out, h2, c, WALL: tl.constexpr, BLOCK: tl.constexpr):
+        # out[i] = c sum over row i's pairs of (h^2 - r^2)^3, r < h (nodes.density._poly6_body),
+        # each wall pair weighed by its sample's psi_b with WALL (_wall_poly6_body)
         i = tl.program_id(0)
         start = tl.load(offsets + i)
         end = tl.load(offsets + i + 1)
@@ -75,24 +76,11 @@ def _kernels(interpret: bool):
             inside = at < end
             rk = tl.load(r + at, mask=inside, other=0.0)
             d = tl.maximum(h2 - rk * rk, 0.0)
-            acc += tl.where(inside, d * d * d, 0.0)
-        tl.store(out + i, tl.sum(acc, axis=0) * c)
-
-    @triton.jit
-    def wall_poly6_rows(offsets, r, bj, psi, out, h2, c, BLOCK: tl.constexpr):
-        # out[i] = c sum over row i's wall pairs of (h^2 - r^2)^3 psi_b (_wall_poly6_body)
-        i = tl.program_id(0)
-        start = tl.load(offsets + i)
-        end = tl.load(offsets + i + 1)
-        acc = tl.zeros([BLOCK], dtype=tl.float32)
-        for k in range(start, end, BLOCK):
-            at = k + tl.arange(0, BLOCK)
-            inside = at < end
-            rk = tl.load(r + at, mask=inside, other=0.0)
-            b = tl.load(bj + at, mask=inside, other=0)
-            w = tl.load(psi + b, mask=inside, other=0.0)
-            d = tl.maximum(h2 - rk * rk, 0.0)
-            acc += tl.where(inside, d * d * d * w, 0.0)
+            term = d * d * d
+            if WALL:
+                b = tl.load(bj + at, mask=inside, other=0)
+                term = term * tl.load(psi + b, mask=inside, other=0.0)
+            acc += tl.where(inside, term, 0.0)
         tl.store(out + i, tl.sum(acc, axis=0) * c)
 
     @triton.jit
@@ -122,30 +110,33 @@ def _kernels(interpret: bool):
         tl.store(out + 3 * i + 1, tl.sum(ay, axis=0))
         tl.store(out + 3 * i + 2, tl.sum(az, axis=0))
 
-    return poly6_rows, wall_poly6_rows, pressure_rows
+    return poly6_rows, pressure_rows
 
 
-def _launch(kernel, n: int, offsets: torch.Tensor, *args) -> torch.Tensor:
+def _poly6(offsets: torch.Tensor, r: torch.Tensor, bj: torch.Tensor | None,
+           psi: torch.Tensor | None, h: float, c: float) -> torch.Tensor:
+    n = offsets.numel() - 1
     out = torch.empty(n, dtype=torch.float32, device=offsets.device)
     if n:
-        kernel[(n,)](offsets.contiguous(), *args[:-2], out, *args[-2:], BLOCK=BLOCK)
+        wall = bj is not None
+        r = r.float().contiguous()
+        kernel = _kernels(mode() == "interpret")[0]
+        kernel[(n,)](offsets.contiguous(), r, bj.contiguous() if wall else r,
+                     psi.float().contiguous() if wall else r, out, float(h * h), float(c),
+                     WALL=wall, BLOCK=BLOCK)
     return out
 
 
 def poly6_row_sums(offsets: torch.Tensor, r: torch.Tensor, h: float, c: float) -> torch.Tensor:
     """(n,) c sum_j (h^2 - r_ij^2)^3 over each row's pairs (``offsets``: (n + 1,) the rows'
     runs in the row-sorted pair list; ``r``: (P,) float32 distances)."""
-    kernel = _kernels(mode() == "interpret")[0]
-    return _launch(kernel, offsets.numel() - 1, offsets, r.float().contiguous(),
-                   float(h * h), float(c))
+    return _poly6(offsets, r, None, None, h, c)
 
 
 def wall_poly6_row_sums(offsets: torch.Tensor, r: torch.Tensor, bj: torch.Tensor,
                         psi: torch.Tensor, h: float, c: float) -> torch.Tensor:
     """(n,) c sum_b (h^2 - r_ib^2)^3 psi_b over each row's wall pairs."""
-    kernel = _kernels(mode() == "interpret")[1]
-    return _launch(kernel, offsets.numel() - 1, offsets, r.float().contiguous(),
-                   bj.contiguous(), psi.float().contiguous(), float(h * h), float(c))
+    return _poly6(offsets, r, bj, psi, h, c)
 
 
 def pressure_row_sums(offsets: torch.Tensor, j: torch.Tensor, dx: torch.Tensor, r: torch.Tensor,
@@ -153,7 +144,7 @@ def pressure_row_sums(offsets: torch.Tensor, j: torch.Tensor, dx: torch.Tensor, 
     """(n, 3) sum_j c (dpi_i + dpi_j) gradW_spiky(dx_ij) over each row's fluid pairs, with
     gradW_spiky(dx) = (h - r)^2 / max(r, floor) dx times the kernel's factor folded into ``c``
     (``dx``: (P, 3), any strides; ``dpi``: p / rho^2 with the gradient's normalisation)."""
-    kernel = _kernels(mode() == "interpret")[2]
+    kernel = _kernels(mode() == "interpret")[1]
     n = offsets.numel() - 1
     out = torch.empty((n, 3), dtype=torch.float32, device=offsets.device)
     if n:

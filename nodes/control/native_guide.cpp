@@ -576,19 +576,14 @@ std::tuple<Tensor, Tensor> decode_frame(const std::string& phi, const std::strin
   Tensor rate = torch::empty({nx, ny, nz}, torch::kFloat);
   float* R = rate.data_ptr<float>();
   const float h = static_cast<float>(cell);
-  auto d = [&](const float* m, int64_t c, int64_t i, int64_t len, int64_t stride) -> float {
-    if (len < 2) return 0.0f;
-    if (i == 0) return (m[c + stride] - m[c]) / h;
-    if (i == len - 1) return (m[c] - m[c - stride]) / h;
-    return (m[c + stride] - m[c - stride]) / h / 2.0f;
-  };
   at::parallel_for(0, nx, grain(12 * ny * nz), [&](int64_t b, int64_t e) {
     for (int64_t i = b; i < e; ++i)
       for (int64_t j = 0; j < ny; ++j)
         for (int64_t k = 0; k < nz; ++k) {
           const int64_t c = (i * ny + j) * nz + k;
-          const float div = (d(F + n, c, i, nx, ny * nz) + d(F + 2 * n, c, j, ny, nz))
-                            + d(F + 3 * n, c, k, nz, 1);
+          const float div = (gradient_at(F + n, c, i, nx, ny * nz, h)
+                             + gradient_at(F + 2 * n, c, j, ny, nz, h))
+                            + gradient_at(F + 3 * n, c, k, nz, 1, h);
           R[c] = -div;
         }
   });
