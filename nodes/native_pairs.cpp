@@ -18,7 +18,6 @@
 #include <ATen/Parallel.h>
 
 #include <algorithm>
-#include <atomic>
 #include <cmath>
 #include <cstdint>
 
@@ -55,8 +54,7 @@ Tensor row_sums(const Tensor& offsets, const Tensor& like, F pair) {
 }
 
 // Accessors: contiguous copies (no-ops for the usual contiguous inputs). An empty array reads
-// as zeros at index 0 (the index Idx::at substitutes for a bad one before check() raises):
-// its data pointer may be null.
+// as zeros at index 0: its data pointer may be null.
 template <typename T> const T* zeros3() { static const T z[3] = {}; return z; }
 template <typename T> struct Axes {   // (3, P) or (3, N) rows
   Tensor t; const T* a0; const T* a1; const T* a2;
@@ -74,17 +72,21 @@ template <typename T> struct Vec {
   }
   T operator[](int64_t i) const { return d[i]; }
 };
-struct Idx {   // pair -> particle in [0, bound); empty: the row itself
-  Tensor t; const int64_t* d; uint64_t bound; mutable std::atomic<bool> bad{false};
-  Idx(const Tensor& x, int64_t n)
-      : t(x.contiguous()), d(t.numel() ? t.data_ptr<int64_t>() : nullptr), bound(n) {}
-  int64_t at(int64_t k, int64_t p) const {
-    const int64_t q = d ? d[p] : k;     // the row is checked too: arrays may be shorter
-    if (static_cast<uint64_t>(q) < bound) return q;
-    bad.store(true, std::memory_order_relaxed);
-    return 0;
+// Pair -> particle in [0, bound); empty: the row itself (then the rows are checked, the arrays
+// may be shorter than the offsets say). Every entry is checked once, before any kernel reads
+// through it, in one vectorisable pass: a flag set per pair inside the kernels' loops (an
+// atomic, as threads share it) cost as much as the kernels' arithmetic.
+struct Idx {
+  Tensor t; const int64_t* d;
+  Idx(const Tensor& x, int64_t n, int64_t rows = 0)
+      : t(x.contiguous()), d(t.numel() ? t.data_ptr<int64_t>() : nullptr) {
+    const uint64_t bound = static_cast<uint64_t>(std::max<int64_t>(n, 0));
+    const int64_t m = t.numel();
+    bool bad = !d && static_cast<uint64_t>(std::max<int64_t>(rows, 0)) > bound;
+    for (int64_t p = 0; p < m; ++p) bad |= static_cast<uint64_t>(d[p]) >= bound;
+    TORCH_CHECK(!bad, "pair index out of range");
   }
-  void check() const { TORCH_CHECK(!bad.load(), "pair index out of range"); }
+  int64_t at(int64_t k, int64_t p) const { return d ? d[p] : k; }
 };
 
 // spiky gradient scale: max(h - r, 0)^2 K / max(r, eps), K = -45 / (pi h^6)  (Mueller 2003, eq. 21)
@@ -112,12 +114,12 @@ Tensor wall_poly6(Tensor offsets, Tensor r, Tensor bj, Tensor psi, double hh_, d
     using T = scalar_t;
     const T hh = hh_, c = c_;
     Vec<T> R(r), PSI(psi);
-    Idx J(bj, psi.numel());
+    const int64_t nr = offsets.numel() - 1;   // rows
+    Idx J(bj, psi.numel(), nr);
     Tensor out = row_sums<T, 1>(offsets, r, [&](int64_t k, int64_t p, T* v) {
       const T d = clamp_min(hh - R[p] * R[p], T(0));
       v[0] = d * d * d * PSI[J.at(k, p)] * c;
     });
-    J.check();
     return out;
   });
 }
@@ -134,12 +136,12 @@ Tensor pressure(Tensor offsets, Tensor dxt, Tensor r, Tensor i, Tensor j, Tensor
     const T h = h_, K = K_, eps = eps_, c = c_;
     Axes<T> D(dxt);
     Vec<T> R(r), DPI(dpi);
-    Idx I(i, dpi.numel()), J(j, dpi.numel());
+    const int64_t nr = offsets.numel() - 1;   // rows
+    Idx I(i, dpi.numel(), nr), J(j, dpi.numel(), nr);
     Tensor out = row_sums<T, 3>(offsets, r, [&](int64_t k, int64_t p, T* v) {
       const T coef = (DPI[I.at(k, p)] + DPI[J.at(k, p)]) * spiky(R[p], h, K, eps) * c;
       v[0] = D.a0[p] * coef; v[1] = D.a1[p] * coef; v[2] = D.a2[p] * coef;
     });
-    I.check(); J.check();
     return out;
   });
 }
@@ -154,7 +156,8 @@ Tensor pressure_wall(Tensor offsets, Tensor dxt, Tensor r, Tensor bi, Tensor bj,
     const bool adami = pb.numel() > 0;
     Axes<T> D(dxt);
     Vec<T> R(r), DPI(dpi), PSI(psi), PB(adami ? pb : r);
-    Idx I(bi, dpi.numel()), J(bj, psi.numel());
+    const int64_t nr = offsets.numel() - 1;   // rows
+    Idx I(bi, dpi.numel(), nr), J(bj, psi.numel(), nr);
     TORCH_CHECK(!adami || pb.numel() == psi.numel(), "pb and psi differ in length");
     Tensor out = row_sums<T, 3>(offsets, r, [&](int64_t k, int64_t p, T* v) {
       const int64_t b = J.at(k, p);
@@ -163,7 +166,6 @@ Tensor pressure_wall(Tensor offsets, Tensor dxt, Tensor r, Tensor bi, Tensor bj,
       const T coef = -(dp * PSI[b] * spiky(R[p], h, K, eps));
       v[0] = D.a0[p] * coef; v[1] = D.a1[p] * coef; v[2] = D.a2[p] * coef;
     });
-    I.check(); J.check();
     return out;
   });
 }
@@ -177,7 +179,8 @@ Tensor wall_pressure(Tensor offsets, Tensor dxt, Tensor r, Tensor bi, Tensor pre
     const T hh = hh_, c = c_;
     Axes<T> D(dxt), A(at);
     Vec<T> R(r), P(pres), RHO(rho);
-    Idx I(bi, std::min({pres.numel(), rho.numel(), at.size(1)}));
+    const int64_t nr = offsets.numel() - 1;   // rows
+    Idx I(bi, std::min({pres.numel(), rho.numel(), at.size(1)}), nr);
     Tensor out = row_sums<T, 2>(offsets, r, [&](int64_t k, int64_t p, T* v) {
       const int64_t f = I.at(k, p);
       const T d = clamp_min(hh - R[p] * R[p], T(0));
@@ -186,7 +189,6 @@ Tensor wall_pressure(Tensor offsets, Tensor dxt, Tensor r, Tensor bi, Tensor pre
       v[0] = (P[f] - head) * w;
       v[1] = w;
     });
-    I.check();
     return out;
   });
 }
@@ -212,7 +214,6 @@ Tensor wall_pressure_scatter(Tensor dxt, Tensor r, Tensor bi, Tensor bj, Tensor 
       o[2 * b] = o[2 * b] + (P[f] - head) * w;
       o[2 * b + 1] = o[2 * b + 1] + w;
     }
-    I.check(); B.check();
     return out;
   });
 }
@@ -225,7 +226,8 @@ Tensor artificial(Tensor offsets, Tensor dxt, Tensor r, Tensor i, Tensor j, Tens
     const T h = h_, K = K_, eps = eps_, hh01 = hh01_, c = c_;
     Axes<T> D(dxt), V(vt);
     Vec<T> R(r), RHO(rho);
-    Idx I(i, vt.size(1)), J(j, std::min(vt.size(1), rho.numel()));
+    const int64_t nr = offsets.numel() - 1;   // rows
+    Idx I(i, vt.size(1), nr), J(j, std::min(vt.size(1), rho.numel()), nr);
     Tensor out = row_sums<T, 3>(offsets, r, [&](int64_t k, int64_t p, T* v) {
       const int64_t a = I.at(k, p), b = J.at(k, p);
       const T rp = R[p];
@@ -234,7 +236,6 @@ Tensor artificial(Tensor offsets, Tensor dxt, Tensor r, Tensor i, Tensor j, Tens
       const T coef = vdotx * spiky(rp, h, K, eps) / (RHO[b] * (rp * rp + hh01)) * c;
       v[0] = D.a0[p] * coef; v[1] = D.a1[p] * coef; v[2] = D.a2[p] * coef;
     });
-    I.check(); J.check();
     return out;
   });
 }
@@ -247,7 +248,8 @@ Tensor artificial_wall(Tensor offsets, Tensor dxt, Tensor r, Tensor bi, Tensor b
     const T h = h_, K = K_, eps = eps_, hh01 = hh01_, c = c_;
     Axes<T> D(dxt), V(vt);
     Vec<T> R(r), PSI(psi);
-    Idx I(bi, vt.size(1)), J(bj, psi.numel());
+    const int64_t nr = offsets.numel() - 1;   // rows
+    Idx I(bi, vt.size(1), nr), J(bj, psi.numel(), nr);
     Tensor out = row_sums<T, 3>(offsets, r, [&](int64_t k, int64_t p, T* v) {
       const int64_t a = I.at(k, p);
       const T rp = R[p];
@@ -255,7 +257,6 @@ Tensor artificial_wall(Tensor offsets, Tensor dxt, Tensor r, Tensor bi, Tensor b
       const T coef = PSI[J.at(k, p)] * vdotx / (rp * rp + hh01) * spiky(rp, h, K, eps) * c;
       v[0] = D.a0[p] * coef; v[1] = D.a1[p] * coef; v[2] = D.a2[p] * coef;
     });
-    I.check(); J.check();
     return out;
   });
 }
@@ -268,14 +269,14 @@ Tensor laplacian(Tensor offsets, Tensor r, Tensor i, Tensor j, Tensor vt, Tensor
     const T h = h_, c = c_;
     Axes<T> V(vt);
     Vec<T> R(r), RHO(rho);
-    Idx I(i, vt.size(1)), J(j, std::min(vt.size(1), rho.numel()));
+    const int64_t nr = offsets.numel() - 1;   // rows
+    Idx I(i, vt.size(1), nr), J(j, std::min(vt.size(1), rho.numel()), nr);
     Tensor out = row_sums<T, 3>(offsets, r, [&](int64_t k, int64_t p, T* v) {
       const int64_t a = I.at(k, p), b = J.at(k, p);
       const T w = clamp_min(h - R[p], T(0)) * c / RHO[b];
       v[0] = (V.a0[b] - V.a0[a]) * w; v[1] = (V.a1[b] - V.a1[a]) * w;
       v[2] = (V.a2[b] - V.a2[a]) * w;
     });
-    I.check(); J.check();
     return out;
   });
 }
@@ -287,19 +288,27 @@ Tensor continuity(Tensor offsets, Tensor dxt, Tensor c, Tensor i, Tensor j, Tens
     using T = scalar_t;
     Axes<T> D(dxt), V(vt);
     Vec<T> C(c);
-    Idx I(i, vt.size(1)), J(wall ? i : j, vt.size(1));
-    Tensor out = row_sums<T, 1>(offsets, c, [&](int64_t k, int64_t p, T* v) {
-      const int64_t a = I.at(k, p);
-      if (wall) {
+    const int64_t nr = offsets.numel() - 1;   // rows
+    Idx I(i, vt.size(1), nr), J(wall ? i : j, vt.size(1), nr);
+    // three loops, not one with per-pair branches: the hottest kernel of DFSPH's iterations
+    if (wall) {
+      return row_sums<T, 1>(offsets, c, [&](int64_t k, int64_t p, T* v) {
+        const int64_t a = I.at(k, p);
         v[0] = C[p] * (V.a0[a] * D.a0[p] + V.a1[a] * D.a1[p] + V.a2[a] * D.a2[p]);
-      } else {
-        const int64_t b = J.at(k, p);
-        v[0] = C[p] * ((V.a0[a] - V.a0[b]) * D.a0[p] + (V.a1[a] - V.a1[b]) * D.a1[p]
-                       + (V.a2[a] - V.a2[b]) * D.a2[p]);
-      }
+      });
+    }
+    if (!I.d) {    // the receiving particle is the row
+      return row_sums<T, 1>(offsets, c, [&](int64_t k, int64_t p, T* v) {
+        const int64_t b = J.d[p];
+        v[0] = C[p] * ((V.a0[k] - V.a0[b]) * D.a0[p] + (V.a1[k] - V.a1[b]) * D.a1[p]
+                       + (V.a2[k] - V.a2[b]) * D.a2[p]);
+      });
+    }
+    return row_sums<T, 1>(offsets, c, [&](int64_t k, int64_t p, T* v) {
+      const int64_t a = I.at(k, p), b = J.at(k, p);
+      v[0] = C[p] * ((V.a0[a] - V.a0[b]) * D.a0[p] + (V.a1[a] - V.a1[b]) * D.a1[p]
+                     + (V.a2[a] - V.a2[b]) * D.a2[p]);
     });
-    I.check(); J.check();
-    return out;
   });
 }
 
@@ -345,7 +354,6 @@ std::vector<Tensor> geometry(Tensor xa, Tensor a, Tensor xb, Tensor b) {
         rr[p] = std::sqrt(x * x + y * y + z * z);
       }
     });
-    A.check(); B.check();
   });
   return {dxt, r};
 }
