@@ -71,10 +71,11 @@ import torch
 from pydantic import Field
 
 from sphgraph.graph import Node
-from sphgraph.nodes.forces import pressure_acceleration
+from sphgraph.nodes.forces import pressure_acceleration, pressure_scales
 from sphgraph.nodes.kernels import poly6_grad_scale, spiky_grad_scale, \
     spiky_gradient_normalisation
-from sphgraph.nodes.pairs import PairBody, blocked_sum, gather
+from sphgraph.nodes.pairs import PairBody, PairScale, axis_rows, blocked_sum, gather, \
+    pair_scale
 from sphgraph.nodes.pcisph import prototype_gradient_sums
 from sphgraph.nodes.solvers import SOLVER_INPUTS, SOLVER_OUTPUTS, IterativeSolverParams, \
     SolverStats, compression_errors, total
@@ -122,27 +123,32 @@ ALPHA_SUMS = PairBody(_alpha_sums_body, native="alpha_sums")
 # the continuity equation's two terms, with their native kernels (nodes.native_pairs)
 CONTINUITY = PairBody(_continuity_body, native="continuity")
 CONTINUITY_WALL = PairBody(_continuity_wall_body, native="continuity_wall")
+# the per-pair gradient factors of alpha and the continuity equation
+POLY6_GRAD = PairScale(poly6_grad_scale, native="poly6_grad")
+SPIKY_GRAD = PairScale(spiky_grad_scale, native="spiky_grad")
 
 
 class PairGradients:
     """The per-pair factors of one step, shared by alpha and every continuity evaluation:
-    m gradW_ij = cp_ij dx_ij (poly6) and psi_b gradW_ib = cb_ib dx_ib, the offsets by axis."""
+    m gradW_ij = cp_ij dx_ij (poly6) and psi_b gradW_ib = cb_ib dx_ib, the offsets by axis;
+    and the pressure force's spiky scales (``scales``), shared by every pressure pass."""
 
     def __init__(self, p: Particles, nb: Neighbours, boundary: Boundary | None):
         h = p.support
         self.p, self.nb = p, nb
+        self.scales = pressure_scales(p, nb, boundary)
         self.dx = _axes(nb.dx)
-        self.cp = p.mass * poly6_grad_scale(nb.r, h)
+        self.cp = pair_scale(POLY6_GRAD, nb.r, h, p.mass)
         self.walls = boundary is not None and nb.bi.numel() > 0
         if self.walls:
             self.psi = gather(boundary.psi, nb.bj)
             self.bdx = _axes(nb.bdx)
-            self.cb = self.psi * poly6_grad_scale(nb.br, h)
+            self.cb = self.psi * pair_scale(POLY6_GRAD, nb.br, h)
 
     def density_rate(self, v: torch.Tensor) -> torch.Tensor:
         """Drho_i/Dt = sum_j m (v_i - v_j) . gradW_ij + sum_b psi_b v_i . gradW_ib."""
         nb, n = self.nb, self.p.n
-        vt = v.t().contiguous()
+        vt = axis_rows(v)
         d = blocked_sum(nb.rows, n, CONTINUITY, (nb.dx.t(), self.cp, nb.i, nb.j), (vt,), None)
         if self.walls:
             d = d + blocked_sum(nb.wall_rows, n, CONTINUITY_WALL, (nb.bdx.t(), self.cb, nb.bi),
@@ -152,12 +158,12 @@ class PairGradients:
     def alpha(self, rho: torch.Tensor) -> torch.Tensor:
         p, nb, n, h = self.p, self.nb, self.p.n, self.p.support
         kn = spiky_gradient_normalisation(p.spacing, h)   # as in the pressure force
-        cs = p.mass * kn * spiky_grad_scale(nb.r, h)      # m grad'W_ij = cs dx_ij
+        cs = pair_scale(SPIKY_GRAD, nb.r, h, p.mass * kn)   # m grad'W_ij = cs dx_ij
         # per row: sum m gradW (3), sum m grad'W (3), sum m^2 gradW . grad'W
         s = blocked_sum(nb.rows, n, ALPHA_SUMS, (nb.dx.t(), self.cp, cs, nb.r), (), 7)
         sp, ss, diag = [s[:, 0], s[:, 1], s[:, 2]], [s[:, 3], s[:, 4], s[:, 5]], s[:, 6]
         if self.walls:
-            cbs = self.psi * kn * spiky_grad_scale(nb.br, h)
+            cbs = self.psi * kn * pair_scale(SPIKY_GRAD, nb.br, h)
             w = blocked_sum(nb.wall_rows, n, ALPHA_SUMS, (nb.bdx.t(), self.cb, cbs, nb.br), (),
                             7)
             sp = [a + w[:, k] for k, a in enumerate(sp)]
@@ -219,7 +225,8 @@ def solve_divergence(p: Particles, nb: Neighbours, boundary: Boundary | None, rh
         if err[0] < eta_v or k >= max_iterations:
             return v, k, first, err
         kappa_v = (kappa_v + gain * r).clamp_min(0.0)
-        v = p.v + dt * pressure_acceleration(p, nb, boundary, rho, kappa_v * rho, accel=no_head)
+        v = p.v + dt * pressure_acceleration(p, nb, boundary, rho, kappa_v * rho, accel=no_head,
+                                             scales=grads.scales)
         k += 1
 
 
@@ -243,7 +250,8 @@ def solve_density(p: Particles, nb: Neighbours, boundary: Boundary | None, rho: 
             if k >= max_iterations or err[0] < eta:
                 return v, kappa, k, err
         kappa = (kappa + gain * r).clamp_min(0.0)
-        v = v_base + dt * pressure_acceleration(p, nb, boundary, rho, kappa * rho, accel=a_np)
+        v = v_base + dt * pressure_acceleration(p, nb, boundary, rho, kappa * rho, accel=a_np,
+                                                scales=grads.scales)
         k += 1
 
 

@@ -31,8 +31,8 @@ from sphgraph.nodes import triton_pairs
 from sphgraph.nodes.errors import InputMismatch
 from sphgraph.nodes.kernels import RADIUS_FLOOR, poly6_coefficient, spiky_gradient_coefficient, \
     spiky_gradient_normalisation, viscosity_laplacian_coefficient
-from sphgraph.nodes.pairs import PairBody, blocked_sum, boundary_pairs, fluid_pairs, \
-    same_particles
+from sphgraph.nodes.pairs import PairBody, PairScale, axis_rows, blocked_sum, boundary_pairs, \
+    fluid_pairs, pair_scale, same_particles
 from sphgraph.nodes.types import BOUNDARY, FLOAT, NEIGHBOURS, PARTICLES, SCALAR_FIELD, \
     VECTOR_FIELD, Boundary, Neighbours, Particles, Vec3
 
@@ -54,22 +54,29 @@ def _dot(a, dxt: torch.Tensor) -> torch.Tensor:
     return a[0] * dxt[0] + a[1] * dxt[1] + a[2] * dxt[2]
 
 
-def _pressure_body(dxt, r, i, j, dpi, h: float, c: float):
+def _spiky_or_scale(r: torch.Tensor, h: float | None) -> torch.Tensor:
+    """The pair's spiky gradient scale: computed from r, or ``r`` itself when ``h`` is None (a
+    scale the solver computed once for the step's geometry, ``pressure_scales``)."""
+    return r if h is None else _spiky(r, h)
+
+
+def _pressure_body(dxt, r, i, j, dpi, h: float | None, c: float):
     """c (dpi_i + dpi_j) gradW_spiky(dx_ij), c = -m."""
-    coef = (dpi.index_select(0, i) + dpi.index_select(0, j)) * _spiky(r, h) * c
+    coef = (dpi.index_select(0, i) + dpi.index_select(0, j)) * _spiky_or_scale(r, h) * c
     return dxt * coef
 
 
-def _pressure_wall_body(dxt, r, bi, bj, dpi, psi, h: float):
+def _pressure_wall_body(dxt, r, bi, bj, dpi, psi, h: float | None):
     """-psi_b dpi_i gradW_spiky(dx_ib) (Akinci's wall term)."""
-    coef = dpi.index_select(0, bi) * psi.index_select(0, bj) * _spiky(r, h)
+    coef = dpi.index_select(0, bi) * psi.index_select(0, bj) * _spiky_or_scale(r, h)
     return dxt * (-coef)
 
 
-def _pressure_wall_adami_body(dxt, r, bi, bj, dpi, psi, pb, h: float, inv_rho0_sq: float):
+def _pressure_wall_adami_body(dxt, r, bi, bj, dpi, psi, pb, h: float | None,
+                              inv_rho0_sq: float):
     """-psi_b (dpi_i + p_b / rho0^2) gradW_spiky(dx_ib)."""
     dp = dpi.index_select(0, bi) + pb.index_select(0, bj) * inv_rho0_sq
-    coef = dp * psi.index_select(0, bj) * _spiky(r, h)
+    coef = dp * psi.index_select(0, bj) * _spiky_or_scale(r, h)
     return dxt * (-coef)
 
 
@@ -111,6 +118,7 @@ WALL_PRESSURE = PairBody(_wall_pressure_body, native="wall_pressure")
 ARTIFICIAL = PairBody(_artificial_body, native="artificial")
 ARTIFICIAL_WALL = PairBody(_artificial_wall_body, native="artificial_wall")
 LAPLACIAN = PairBody(_laplacian_body, native="laplacian")
+SPIKY = PairScale(_spiky, native="spiky")      # the pressure passes' per-pair scale
 
 
 def _axes(t: torch.Tensor) -> torch.Tensor:
@@ -127,16 +135,30 @@ def wall_pressure(p: Particles, nb: Neighbours, boundary: Boundary, pressure: to
     with a_f the fluid's non-pressure acceleration (gravity, for a fluid at rest)."""
     m = boundary.x.shape[0]
     nd = blocked_sum(nb.bj, m, WALL_PRESSURE, (_axes(nb.bdx), nb.br, nb.bi),
-                     (pressure, rho, accel.t().contiguous(), p.support,
+                     (pressure, rho, axis_rows(accel), p.support,
                       poly6_coefficient(p.support)), 2)
     return (nd[:, 0] / nd[:, 1].clamp_min(1e-30)).clamp_min(0.0)
+
+
+def pressure_scales(p: Particles, nb: Neighbours, boundary: Boundary | None):
+    """The spiky gradient scale of every fluid pair and wall pair at the step's geometry, for
+    a solver that evaluates the pressure force several times in one step (PCISPH, DFSPH):
+    ``pressure_acceleration(..., scales=...)`` then reads them instead of computing them in
+    every pass, with the same values (the sums are the same bit for bit)."""
+    h = p.support
+    walls = boundary is not None and nb.bi.numel() > 0
+    return pair_scale(SPIKY, nb.r, h), (pair_scale(SPIKY, nb.br, h) if walls else None)
 
 
 def pressure_acceleration(p: Particles, nb: Neighbours, boundary: Boundary | None,
                           rho: torch.Tensor, pressure: torch.Tensor,
                           x: torch.Tensor | None = None,
-                          accel: torch.Tensor | None = None) -> torch.Tensor:
+                          accel: torch.Tensor | None = None, scales=None) -> torch.Tensor:
+    """``scales``: ``pressure_scales(p, nb, boundary)`` of this step (only at the step's own
+    positions, ``x`` None)."""
     same_particles(p, nb, density=rho, pressure=pressure, accel=accel)
+    if scales is not None and x is not None:
+        raise ValueError("pressure_acceleration: scales hold the step's geometry, not x's")
     h = p.support
     k = spiky_gradient_normalisation(p.spacing, h)
     dpi = pressure * k / (rho * rho)
@@ -146,19 +168,21 @@ def pressure_acceleration(p: Particles, nb: Neighbours, boundary: Boundary | Non
                                            -p.mass * spiky_gradient_coefficient(h),
                                            RADIUS_FLOOR * h)
     else:
-        a = blocked_sum(nb.rows, p.n, PRESSURE, (_axes(dx), r, nb.i, nb.j), (dpi, h, -p.mass),
+        sr, sh = (r, h) if scales is None else (scales[0], None)
+        a = blocked_sum(nb.rows, p.n, PRESSURE, (_axes(dx), sr, nb.i, nb.j), (dpi, sh, -p.mass),
                         3)
     if boundary is not None and nb.bi.numel():
         dxb, rb = boundary_pairs(p, boundary, nb, x)
-        pair_args = (_axes(dxb), rb, nb.bi, nb.bj)
+        sr, sh = (rb, h) if scales is None or scales[1] is None else (scales[1], None)
+        pair_args = (_axes(dxb), sr, nb.bi, nb.bj)
         if accel is not None:
             pb = wall_pressure(p, nb, boundary, pressure, rho, accel)
             a = a + blocked_sum(nb.wall_rows, p.n, PRESSURE_WALL_ADAMI, pair_args,
-                                (dpi, boundary.psi, pb, h,
+                                (dpi, boundary.psi, pb, sh,
                                  k / (p.rest_density * p.rest_density)), 3)
         else:
             a = a + blocked_sum(nb.wall_rows, p.n, PRESSURE_WALL, pair_args,
-                                (dpi, boundary.psi, h), 3)
+                                (dpi, boundary.psi, sh), 3)
     return a
 
 
@@ -167,7 +191,7 @@ def laplacian_viscosity(p: Particles, nb: Neighbours, rho: torch.Tensor, mu: flo
     _, r = fluid_pairs(p, nb)
     c = p.mass * viscosity_laplacian_coefficient(p.support)
     a = blocked_sum(nb.rows, p.n, LAPLACIAN, (r, nb.i, nb.j),
-                    (p.v.t().contiguous(), rho, p.support, c), 3)
+                    (axis_rows(p.v), rho, p.support, c), 3)
     return a * (mu / rho).unsqueeze(-1)
 
 
@@ -178,7 +202,7 @@ def artificial_viscosity(p: Particles, nb: Neighbours, boundary: Boundary | None
     same_particles(p, nb, density=rho)
     h = p.support
     dx, r = fluid_pairs(p, nb)
-    vt = p.v.t().contiguous()
+    vt = axis_rows(p.v)
     a = blocked_sum(nb.rows, p.n, ARTIFICIAL, (_axes(dx), r, nb.i, nb.j),
                     (vt, rho, h, 10.0 * nu * p.mass), 3)
     psi, nu_b = wall_friction(boundary, nu, nu_boundary)

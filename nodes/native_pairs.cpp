@@ -128,9 +128,10 @@ Tensor wall_poly6(Tensor offsets, Tensor r, Tensor bj, Tensor psi, double hh_, d
 // boilerplate by design; each differs in its per-pair lines, and a macro over the frame would
 // hide the types the compiler checks.
 
-// c (dpi_i + dpi_j) gradW_spiky(dx_ij), c = -m (Monaghan 1992, eq. 3.3)
+// c (dpi_i + dpi_j) gradW_spiky(dx_ij), c = -m (Monaghan 1992, eq. 3.3). `scaled`: r holds
+// each pair's spiky scale already (nodes.forces.pressure_scales), read instead of computed.
 Tensor pressure(Tensor offsets, Tensor dxt, Tensor r, Tensor i, Tensor j, Tensor dpi,
-                double h_, double K_, double eps_, double c_) {
+                double h_, double K_, double eps_, bool scaled, double c_) {
   return AT_DISPATCH_FLOATING_TYPES(r.scalar_type(), "pressure", [&] {
     using T = scalar_t;
     const T h = h_, K = K_, eps = eps_, c = c_;
@@ -138,18 +139,24 @@ Tensor pressure(Tensor offsets, Tensor dxt, Tensor r, Tensor i, Tensor j, Tensor
     Vec<T> R(r), DPI(dpi);
     const int64_t nr = offsets.numel() - 1;   // rows
     Idx I(i, dpi.numel(), nr), J(j, dpi.numel(), nr);
-    Tensor out = row_sums<T, 3>(offsets, r, [&](int64_t k, int64_t p, T* v) {
+    if (scaled) {
+      return row_sums<T, 3>(offsets, r, [&](int64_t k, int64_t p, T* v) {
+        const T coef = (DPI[I.at(k, p)] + DPI[J.at(k, p)]) * R[p] * c;
+        v[0] = D.a0[p] * coef; v[1] = D.a1[p] * coef; v[2] = D.a2[p] * coef;
+      });
+    }
+    return row_sums<T, 3>(offsets, r, [&](int64_t k, int64_t p, T* v) {
       const T coef = (DPI[I.at(k, p)] + DPI[J.at(k, p)]) * spiky(R[p], h, K, eps) * c;
       v[0] = D.a0[p] * coef; v[1] = D.a1[p] * coef; v[2] = D.a2[p] * coef;
     });
-    return out;
   });
 }
 
 // -psi_b (dpi_i + pb_b inv) gradW_spiky(dx_ib): Akinci 2012 eq. 9 (pb empty), or with Adami's
-// wall pressure (Adami, Hu & Adams 2012)
+// wall pressure (Adami, Hu & Adams 2012); `scaled` as for pressure
 Tensor pressure_wall(Tensor offsets, Tensor dxt, Tensor r, Tensor bi, Tensor bj, Tensor dpi,
-                     Tensor psi, Tensor pb, double inv_, double h_, double K_, double eps_) {
+                     Tensor psi, Tensor pb, double inv_, double h_, double K_, double eps_,
+                     bool scaled) {
   return AT_DISPATCH_FLOATING_TYPES(r.scalar_type(), "pressure_wall", [&] {
     using T = scalar_t;
     const T h = h_, K = K_, eps = eps_, inv = inv_;
@@ -163,7 +170,7 @@ Tensor pressure_wall(Tensor offsets, Tensor dxt, Tensor r, Tensor bi, Tensor bj,
       const int64_t b = J.at(k, p);
       T dp = DPI[I.at(k, p)];
       if (adami) dp = dp + PB[b] * inv;
-      const T coef = -(dp * PSI[b] * spiky(R[p], h, K, eps));
+      const T coef = -(dp * PSI[b] * (scaled ? R[p] : spiky(R[p], h, K, eps)));
       v[0] = D.a0[p] * coef; v[1] = D.a1[p] * coef; v[2] = D.a2[p] * coef;
     });
     return out;
@@ -329,6 +336,38 @@ Tensor alpha_sums(Tensor offsets, Tensor dxt, Tensor c1, Tensor c2, Tensor r) {
   });
 }
 
+// Per-pair kernel factors, elementwise, in the operation order of their torch rules (then
+// `factor *` that, when has_factor): rule 0, kernels.poly6_grad_scale: c d d, d = max(h^2 - r^2,
+// 0); rule 1, kernels.spiky_grad_scale: c q q / max(r, eps); rule 2, forces._spiky:
+// q q c / max(r, eps), q = max(h - r, 0).
+Tensor pair_scale(Tensor r, int64_t rule, double h_, double c_, double eps_, bool has_factor,
+                  double factor_) {
+  TORCH_CHECK(r.dim() == 1 && rule >= 0 && rule <= 2, "pair_scale: (P,) distances, rule 0-2");
+  Tensor rc = r.contiguous();
+  Tensor out = torch::empty_like(rc);
+  AT_DISPATCH_FLOATING_TYPES(r.scalar_type(), "pair_scale", [&] {
+    using T = scalar_t;
+    const T h = h_, hh = h_ * h_, c = c_, eps = eps_, f = factor_;
+    const T* R = rc.data_ptr<T>();
+    T* o = out.data_ptr<T>();
+    at::parallel_for(0, rc.numel(), 4096, [&](int64_t p0, int64_t p1) {
+      for (int64_t p = p0; p < p1; ++p) {
+        const T x = R[p];
+        T s;
+        if (rule == 0) {
+          const T d = clamp_min(hh - x * x, T(0));
+          s = c * d * d;
+        } else {
+          const T q = clamp_min(h - x, T(0));
+          s = rule == 1 ? c * q * q / clamp_min(x, eps) : q * q * c / clamp_min(x, eps);
+        }
+        o[p] = has_factor ? f * s : s;
+      }
+    });
+  });
+  return out;
+}
+
 // dx = xa[a] - xb[b] stored as (3, P) rows, r = sqrt((dx^2 + dy^2) + dz^2)
 std::vector<Tensor> geometry(Tensor xa, Tensor a, Tensor xb, Tensor b) {
   TORCH_CHECK(xa.dim() == 2 && xa.size(1) == 3 && xb.dim() == 2 && xb.size(1) == 3,
@@ -372,5 +411,6 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("laplacian", &laplacian);
   m.def("continuity", &continuity);
   m.def("alpha_sums", &alpha_sums);
+  m.def("pair_scale", &pair_scale);
   m.def("geometry", &geometry);
 }

@@ -28,7 +28,8 @@ import os
 
 import torch
 
-from sphgraph.nodes.kernels import RADIUS_FLOOR, spiky_gradient_coefficient
+from sphgraph.nodes.kernels import RADIUS_FLOOR, poly6_gradient_coefficient, \
+    spiky_gradient_coefficient
 from sphgraph.nodes.native_build import PAIR_KERNELS
 
 EXTENSION = PAIR_KERNELS     # the compiled native_pairs.cpp
@@ -62,9 +63,12 @@ def _self(t: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
     return t[:0] if t is index else t
 
 
-def _spiky_consts(h: float):
-    """The constants of ``nodes.forces._spiky`` (from nodes/kernels.py)."""
-    return h, spiky_gradient_coefficient(h), RADIUS_FLOOR * h
+def _spiky_consts(h: float | None):
+    """The constants of ``nodes.forces._spiky`` (from nodes/kernels.py) and whether the pair
+    argument ``r`` is the spiky scale itself (``h`` None: ``nodes.forces.pressure_scales``)."""
+    if h is None:
+        return 0.0, 0.0, 0.0, True
+    return h, spiky_gradient_coefficient(h), RADIUS_FLOOR * h, False
 
 
 # Each wrapper takes (ext, offsets, index, *pair_args, *other_args) as the body gets them.
@@ -98,12 +102,12 @@ def _wall_pressure(ext, off, index, dxt, r, bi, pressure, rho, at, h, c, n):
 
 
 def _artificial(ext, off, index, dxt, r, i, j, vt, rho, h, c):
-    return ext.artificial(off, dxt, r, _self(i, index), j, vt, rho, *_spiky_consts(h),
+    return ext.artificial(off, dxt, r, _self(i, index), j, vt, rho, *_spiky_consts(h)[:3],
                           0.01 * h * h, c)
 
 
 def _artificial_wall(ext, off, index, dxt, r, bi, bj, vt, psi, h, c):
-    return ext.artificial_wall(off, dxt, r, _self(bi, index), bj, vt, psi, *_spiky_consts(h),
+    return ext.artificial_wall(off, dxt, r, _self(bi, index), bj, vt, psi, *_spiky_consts(h)[:3],
                                0.01 * h * h, c)
 
 
@@ -161,6 +165,26 @@ def row_sums(index: torch.Tensor, n: int, offsets: torch.Tensor | None, kernel: 
     if ext is None:
         return None
     return wrapper(ext, offsets, index, *pair_args, *other_args)
+
+
+SCALES = {      # the names per-pair factors give (nodes.pairs.PairScale.native) -> (rule, c, eps)
+    "poly6_grad": lambda h: (0, poly6_gradient_coefficient(h), 0.0),     # c d d
+    "spiky_grad": lambda h: (1, spiky_gradient_coefficient(h), RADIUS_FLOOR * h),  # c q q / r
+    "spiky": lambda h: (2, spiky_gradient_coefficient(h), RADIUS_FLOOR * h),       # q q c / r
+}
+
+
+def scale(name: str, r: torch.Tensor, h: float, factor: float | None):
+    """The native ``pairs.pair_scale`` of the rule ``name``: (P,), or None when this call is not
+    for the native path. Raises KeyError for an unknown name."""
+    rule, c, eps = SCALES[name](h)
+    if not _usable((r,)) or r.dim() != 1 or not r.is_floating_point():
+        return None
+    ext = extension()
+    if ext is None:
+        return None
+    return ext.pair_scale(r, rule, h, c, eps, factor is not None,
+                          1.0 if factor is None else factor)
 
 
 def geometry(xa: torch.Tensor, a: torch.Tensor, xb: torch.Tensor, b: torch.Tensor):

@@ -44,6 +44,28 @@ class PairBody:
     native: str | None = None
 
 
+@dataclass(frozen=True)
+class PairScale:
+    """A kernel factor s(r) per pair (grad W(dx) = s(|dx|) dx), with both implementations:
+    ``torch(r, h)`` and ``native``, the rule's name in ``nodes.native_pairs.SCALES`` (the same
+    arithmetic, one pass instead of five torch operations with their temporaries)."""
+
+    torch: Callable[[torch.Tensor, float], torch.Tensor]
+    native: str
+
+
+def pair_scale(scale: PairScale, r: torch.Tensor, h: float,
+               factor: float | None = None) -> torch.Tensor:
+    """``factor * scale.torch(r, h)`` (``factor`` None: the factor alone), per pair; on the CPU
+    with the native kernels on, in one native pass, bit for bit the same."""
+    if r.device.type == "cpu" and r.numel() and native_on():
+        out = native_pairs.scale(scale.native, r, h, factor)
+        if out is not None:
+            return out
+    s = scale.torch(r, h)
+    return s if factor is None else factor * s
+
+
 def same_particles(p: Particles, nb: Neighbours, **fields: torch.Tensor | None) -> None:
     """InputMismatch unless the neighbours were searched over these particles and every
     per-particle field (density, pressure, ...) has one row per particle."""
@@ -76,6 +98,18 @@ def boundary_pairs(p: Particles, b: Boundary, nb: Neighbours, x: torch.Tensor | 
     return pair_geometry(x, nb.bi, b.x, nb.bj, b.axes)
 
 
+def axis_rows(t: torch.Tensor) -> torch.Tensor:
+    """A (K, 3) tensor's (3, K) rows, contiguous (what the pair passes read vectors as). The
+    same values as ``t.t().contiguous()``; on the CPU through numpy, whose transposing copy of a
+    thin tensor is 5x faster than torch's (11 against 53 us at 7 000 rows, 2-core VM): the
+    DFSPH iterations take a dozen of them per step. Only with the native kernels on (the CPU
+    fast path): the pure torch path is the one CUDA runs, and stays the same on every device."""
+    if t.device.type == "cpu" and native_on() and not t.requires_grad and t.dim() == 2 \
+            and t.is_contiguous():
+        return torch.from_numpy(t.numpy().T.copy())
+    return t.t().contiguous()
+
+
 def pair_geometry(xa: torch.Tensor, a: torch.Tensor, xb: torch.Tensor, b: torch.Tensor,
                   xb_axes: torch.Tensor | None = None):
     """dx = xa[a] - xb[b] (P, 3) and r = |dx| (P,). dx is stored axis by axis (a transposed
@@ -89,11 +123,11 @@ def pair_geometry(xa: torch.Tensor, a: torch.Tensor, xb: torch.Tensor, b: torch.
         out = native_pairs.geometry(xa, a, xb, b)
         if out is not None:
             return out
-    xat = xa.t().contiguous()                  # (3, N): per-axis rows, cheap gathers
+    xat = axis_rows(xa)                        # (3, N): per-axis rows, cheap gathers
     if xb is xa:
         xbt = xat
     else:
-        xbt = xb.t().contiguous() if xb_axes is None else xb_axes
+        xbt = axis_rows(xb) if xb_axes is None else xb_axes
     dxt = gather_rows(xat, a)
     dxt.sub_(gather_rows(xbt, b))
     r = torch.addcmul(torch.addcmul(dxt[0] * dxt[0], dxt[1], dxt[1]), dxt[2], dxt[2]).sqrt_()

@@ -36,7 +36,7 @@ from pydantic import Field
 
 from sphgraph.graph import Node
 from sphgraph.nodes.density import summation_density
-from sphgraph.nodes.forces import pressure_acceleration
+from sphgraph.nodes.forces import pressure_acceleration, pressure_scales
 from sphgraph.nodes.kernels import lattice_offsets, poly6_grad_scale, spiky_grad_scale, \
     spiky_gradient_normalisation
 from sphgraph.nodes.solvers import SOLVER_INPUTS, SOLVER_OUTPUTS, IterativeSolverParams, \
@@ -102,6 +102,7 @@ class PcisphSolver(Node):
         pressure = torch.zeros_like(density)
         a_p = torch.zeros_like(p.x)
         rho_star = predicted_density(p, nb, boundary, a_np, a_p, dt.dt)
+        scales = pressure_scales(p, nb, boundary)     # the same geometry in every pass
         k = 0
         while True:
             # the error is read (one host sync) only where it can stop the loop
@@ -110,7 +111,8 @@ class PcisphSolver(Node):
                 if k >= params.max_iterations or mean < params.eta:
                     break
             pressure = (pressure + delta * (rho_star - rho0)).clamp_min(0.0)
-            a_p = pressure_acceleration(p, nb, boundary, density, pressure, accel=a_np)
+            a_p = pressure_acceleration(p, nb, boundary, density, pressure, accel=a_np,
+                                        scales=scales)
             rho_star = predicted_density(p, nb, boundary, a_np, a_p, dt.dt)
             k += 1
         self.stats.write(p.time, k, mean, mx, dt.dt)

@@ -83,7 +83,7 @@ def test_the_pair_passes_use_these_kernels(h):
     want = -45.0 / (math.pi * h ** 6) * (h - r).clamp_min(0) ** 2 / r.clamp_min(1e-12 * h)
     assert torch.allclose(forces._spiky(r, h), want, rtol=1e-12, atol=0.0)
     assert torch.allclose(spiky_grad_scale(r, h), want, rtol=1e-12, atol=0.0)
-    assert native_pairs._spiky_consts(h) == (h, -45.0 / (math.pi * h ** 6), 1e-12 * h)
+    assert native_pairs._spiky_consts(h) == (h, -45.0 / (math.pi * h ** 6), 1e-12 * h, False)
     lap = 45.0 / (math.pi * h ** 6) * (h - r).clamp_min(0)
     assert torch.allclose(viscosity_laplacian(r, h), lap, rtol=1e-12, atol=0.0)
 

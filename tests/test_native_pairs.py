@@ -99,6 +99,13 @@ def torch_geometry(xa, a, xb, b):
             os.environ["SPHGRAPH_NATIVE"] = old
 
 
+def scaled(pair_args, h):
+    """(dxt, r, i, j) with r replaced by each pair's spiky scale, computed by the torch body's
+    own rule."""
+    dxt, r, *rest = pair_args
+    return (dxt, forces._spiky(r, h), *rest)
+
+
 def passes(d, self_index=True):
     """(name, index, n, body, pair_args, other_args, width) of every registered body."""
     h, c9 = d["h"], 315.0 / (64.0 * math.pi * d["h"] ** 9)
@@ -113,6 +120,13 @@ def passes(d, self_index=True):
          (d["dpi"], d["psi"], h), 3),
         ("pressure_wall_adami", d["wall_rows"], d["n"], forces.PRESSURE_WALL_ADAMI, wl,
          (d["dpi"], d["psi"], d["pb"], h, 1e-6), 3),
+        # the same three with each pair's spiky scale precomputed (forces.pressure_scales)
+        ("pressure (scaled)", d["rows"], d["n"], forces.PRESSURE, scaled(fl, h),
+         (d["dpi"], None, -0.02), 3),
+        ("pressure_wall (scaled)", d["wall_rows"], d["n"], forces.PRESSURE_WALL, scaled(wl, h),
+         (d["dpi"], d["psi"], None), 3),
+        ("pressure_wall_adami (scaled)", d["wall_rows"], d["n"], forces.PRESSURE_WALL_ADAMI,
+         scaled(wl, h), (d["dpi"], d["psi"], d["pb"], None, 1e-6), 3),
         ("artificial", d["rows"], d["n"], forces.ARTIFICIAL, fl,
          (d["vt"], d["rho"], h, 2e-5), 3),
         ("artificial_wall", d["wall_rows"], d["n"], forces.ARTIFICIAL_WALL, wl,
@@ -134,7 +148,8 @@ def test_every_pair_term_names_a_native_kernel():
     bodies = [v for mod in (density, forces, dfsph) for v in vars(mod).values()
               if isinstance(v, pairs.PairBody)]
     # + the wall pressure; alpha_sums is tested on fluid and wall pairs
-    assert len(bodies) == len(passes(random_pairs(torch.float32))) + 1 - 1
+    # - 3: the pressure terms are tested with and without their scales precomputed
+    assert len(bodies) == len(passes(random_pairs(torch.float32))) + 1 - 1 - 3
     assert sorted(b.native for b in bodies) == sorted(native.KERNELS)
 
 
@@ -149,6 +164,21 @@ def test_bodies_match_torch(ext, monkeypatch, dtype, self_index):
         assert got.shape == want.shape and got.dtype == dtype, name
         assert want.abs().max() > 0, name
         assert torch.equal(got, want), f"{name}: max error {(got - want).abs().max():.3g}"
+
+
+@pytest.mark.parametrize("dtype", DTYPES)
+@pytest.mark.parametrize("path", ["torch", "native"])
+def test_precomputed_pressure_scales_change_no_bit(ext, monkeypatch, dtype, path):
+    """The pressure terms summed with the step's spiky scales read from pressure_scales'
+    arrays are the sums that compute them per pair, bit for bit, on either path."""
+    d = random_pairs(dtype, seed=7)
+    run = torch_path if path == "torch" else native_path
+    by_name = {name: case for name, *case in passes(d)}
+    for name in ("pressure", "pressure_wall", "pressure_wall_adami"):
+        computed = run(monkeypatch, pairs.blocked_sum, *by_name[name])
+        read = run(monkeypatch, pairs.blocked_sum, *by_name[name + " (scaled)"])
+        assert computed.abs().max() > 0, name
+        assert torch.equal(read, computed), name
 
 
 @pytest.mark.parametrize("dtype", DTYPES)
@@ -349,3 +379,30 @@ def test_index_into_empty_array_raises_not_crashes(ext, case):
                                                       "SPHGRAPH_NATIVE": "1"})
     assert res.returncode == 0, f"rc {res.returncode}: {res.stderr[-500:]}"
     assert "raised:" in res.stdout and "out of range" in res.stdout, res.stdout + res.stderr
+
+
+def pair_scales():
+    return [v for mod in (density, forces, dfsph) for v in vars(mod).values()
+            if isinstance(v, pairs.PairScale)]
+
+
+def test_every_pair_scale_names_a_native_rule():
+    assert sorted(s.native for s in pair_scales()) == sorted(native.SCALES)
+
+
+@pytest.mark.parametrize("dtype", DTYPES)
+@pytest.mark.parametrize("factor", [None, 0.0137])
+def test_pair_scales_match_torch(ext, monkeypatch, dtype, factor):
+    """Each per-pair kernel factor, native against its torch rule, bit for bit: distances
+    across the support (r = 0, inside, r >= h, beyond the Verlet skin)."""
+    d = random_pairs(dtype, seed=11)
+    h = d["h"]
+    r = torch.cat([d["r"], torch.tensor([0.0, 1e-9, h, 1.05 * h], dtype=dtype)])
+    for scale in pair_scales():
+        want = torch_path(monkeypatch, pairs.pair_scale, scale, r, h, factor)
+        with monkeypatch.context() as m:
+            m.setenv("SPHGRAPH_NATIVE", "1")
+            got = native.scale(scale.native, r, h, factor)
+        assert got is not None and got.dtype == dtype, scale.native
+        assert want.abs().max() > 0 and (want == 0).any(), scale.native
+        assert torch.equal(got, want), f"{scale.native}: max error {(got - want).abs().max():.3g}"
