@@ -20,6 +20,8 @@
 #include <algorithm>
 #include <cmath>
 #include <cstdint>
+#include <limits>
+#include <vector>
 
 namespace {
 
@@ -72,18 +74,58 @@ template <typename T> struct Vec {
   }
   T operator[](int64_t i) const { return d[i]; }
 };
+// The largest entry of an int64 index tensor (INT64_MAX when one is negative), remembered for
+// the tensors seen last: a neighbour list's j and bj are read by a dozen passes a step, and
+// scanning them in every pass cost a quarter of a pass. An entry holds while the tensor's
+// storage lives (a weak reference: that storage cannot be freed and another take its place
+// unnoticed) and until the tensor is written in place (its version counter); inference tensors,
+// which have no version counter, are scanned every time. Called with the GIL held (pybind11's
+// default), so the list needs no lock.
+struct Known {
+  c10::weak_intrusive_ptr<c10::StorageImpl> storage;
+  const void* data; int64_t numel; int64_t version; int64_t largest;
+};
+constexpr size_t KNOWN_MAX = 16;
+
+int64_t scan_largest(const int64_t* d, int64_t m) {
+  int64_t mx = -1;
+  bool neg = false;
+  for (int64_t p = 0; p < m; ++p) {
+    mx = std::max(mx, d[p]);
+    neg |= d[p] < 0;
+  }
+  return neg ? std::numeric_limits<int64_t>::max() : mx;
+}
+
+int64_t largest_index(const Tensor& t) {
+  const int64_t* d = t.data_ptr<int64_t>();
+  const int64_t m = t.numel();
+  if (t.is_inference()) return scan_largest(d, m);
+  static std::vector<Known> known;
+  const int64_t version = t._version();
+  const c10::StorageImpl* impl = t.storage().unsafeGetStorageImpl();
+  for (const Known& k : known) {
+    if (k.data == d && k.numel == m && k.version == version) {
+      auto alive = k.storage.lock();
+      if (alive && alive.get() == impl) return k.largest;
+    }
+  }
+  const int64_t largest = scan_largest(d, m);
+  if (known.size() >= KNOWN_MAX) known.erase(known.begin());
+  known.push_back({t.storage().getWeakStorageImpl(), d, m, version, largest});
+  return largest;
+}
+
 // Pair -> particle in [0, bound); empty: the row itself (then the rows are checked, the arrays
-// may be shorter than the offsets say). Every entry is checked once, before any kernel reads
-// through it, in one vectorisable pass: a flag set per pair inside the kernels' loops (an
-// atomic, as threads share it) cost as much as the kernels' arithmetic.
+// may be shorter than the offsets say). Every entry is checked before any kernel reads through
+// it (largest_index: once per index tensor, not once per pass); a flag set per pair inside the
+// kernels' loops (an atomic, as threads share it) cost as much as the kernels' arithmetic.
 struct Idx {
   Tensor t; const int64_t* d;
   Idx(const Tensor& x, int64_t n, int64_t rows = 0)
       : t(x.contiguous()), d(t.numel() ? t.data_ptr<int64_t>() : nullptr) {
-    const uint64_t bound = static_cast<uint64_t>(std::max<int64_t>(n, 0));
-    const int64_t m = t.numel();
-    bool bad = !d && static_cast<uint64_t>(std::max<int64_t>(rows, 0)) > bound;
-    for (int64_t p = 0; p < m; ++p) bad |= static_cast<uint64_t>(d[p]) >= bound;
+    const int64_t bound = std::max<int64_t>(n, 0);
+    const bool bad = d ? largest_index(t) >= bound : std::max<int64_t>(rows, 0) > bound;
     TORCH_CHECK(!bad, "pair index out of range");
   }
   int64_t at(int64_t k, int64_t p) const { return d ? d[p] : k; }

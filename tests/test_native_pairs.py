@@ -226,6 +226,31 @@ def test_bad_index_raises(ext, monkeypatch):
                           (d["dpi"], d["h"], -1.0), 3)
 
 
+def test_an_index_checked_once_is_checked_again_after_a_write(ext, monkeypatch):
+    """The kernels remember the indices they have checked (a neighbour list's, read by every
+    pass): a write in place into one, or a smaller bound, is still caught."""
+    d = random_pairs(torch.float32, seed=9)
+    monkeypatch.setenv("SPHGRAPH_NATIVE", "1")
+    j = d["j"].clone()
+    args = (d["rows"], d["n"], forces.PRESSURE, (d["dxt"], d["r"], d["i"], j))
+    good = pairs.blocked_sum(*args, (d["dpi"], d["h"], -1.0), 3)
+    assert torch.equal(pairs.blocked_sum(*args, (d["dpi"], d["h"], -1.0), 3), good)
+    with pytest.raises(RuntimeError, match="out of range"):     # the same j, fewer particles
+        pairs.blocked_sum(*args, (d["dpi"][: int(j.max())], d["h"], -1.0), 3)
+    j[3] = d["n"] + 4                                 # in place: its version counter moves
+    with pytest.raises(RuntimeError, match="out of range"):
+        pairs.blocked_sum(*args, (d["dpi"], d["h"], -1.0), 3)
+    j[3] = -1
+    with pytest.raises(RuntimeError, match="out of range"):
+        pairs.blocked_sum(*args, (d["dpi"], d["h"], -1.0), 3)
+    j[3] = d["j"][3]                                  # good again
+    assert torch.equal(pairs.blocked_sum(*args, (d["dpi"], d["h"], -1.0), 3), good)
+    view = j[5:]                                      # a write through a view of j
+    view[0] = d["n"]
+    with pytest.raises(RuntimeError, match="out of range"):
+        pairs.blocked_sum(*args, (d["dpi"], d["h"], -1.0), 3)
+
+
 def test_other_dtypes_and_mixed_run_torch(ext, monkeypatch):
     d = random_pairs(torch.float32, seed=11)
     monkeypatch.setenv("SPHGRAPH_NATIVE", "1")
