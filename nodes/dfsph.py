@@ -83,6 +83,28 @@ from sphgraph.nodes.timestep import choose_dt
 from sphgraph.nodes.types import Boundary, Neighbours, Particles
 
 ALPHA_FLOOR = 0.1    # denominator floor of alpha, relative to the prototype particle's
+DIVERGING = 8.0      # a residual max this many times the first one read: the Jacobi iteration
+                     # is diverging (a mode with omega alpha A above 2), so it stops
+
+
+class Best:
+    """The iterate with the lowest mean residual a relaxed Jacobi solve has read, and whether
+    the iteration diverges: a particle whose alpha overestimates its density response (few
+    neighbours, one almost on top of it: the module's docstring) grows by a constant factor per
+    iteration (3.5x measured, the splash preview at 4 ms steps), until NaN. A diverging solve
+    stops at its best iterate instead; the next step starts from the velocities that gives."""
+
+    def __init__(self):
+        self.first, self.err, self.state = None, None, None
+
+    def read(self, err: tuple[float, float], *state) -> bool:
+        """Note this iterate; True when the iteration diverges."""
+        self.first = err if self.first is None else self.first
+        if self.err is None or err[0] < self.err[0]:
+            self.err, self.state = err, state
+        if DIVERGING is None:        # the guard off (tests: what it guards against)
+            return False
+        return not err[1] <= DIVERGING * self.first[1]       # NaN too
 
 
 @functools.lru_cache(maxsize=16)
@@ -217,13 +239,14 @@ def solve_divergence(p: Particles, nb: Neighbours, boundary: Boundary | None, rh
     gain = omega * alpha / (dt * dt)
     no_head = torch.zeros_like(p.x)          # Adami extrapolation of kappa_v, no gravity head
     kappa_v = torch.zeros_like(rho)
-    v, k, first = p.v, 0, None
+    v, k, best = p.v, 0, Best()
     while True:
         r = dt * grads.density_rate(v)
         err = compression_errors(r, rho0)
-        first = err if first is None else first
+        if best.read(err, v):
+            return best.state[0], k, best.first, best.err
         if err[0] < eta_v or k >= max_iterations:
-            return v, k, first, err
+            return v, k, best.first, err
         kappa_v = (kappa_v + gain * r).clamp_min(0.0)
         v = p.v + dt * pressure_acceleration(p, nb, boundary, rho, kappa_v * rho, accel=no_head,
                                              scales=grads.scales)
@@ -242,11 +265,13 @@ def solve_density(p: Particles, nb: Neighbours, boundary: Boundary | None, rho: 
     rho0 = p.rest_density
     gain = omega * alpha / (dt * dt)
     kappa = torch.zeros_like(rho)
-    v, k = v_base, 0
+    v, k, best = v_base, 0, Best()
     while True:
         r = rho + dt * grads.density_rate(v) - rho0
         if k >= min(min_iterations, max_iterations):   # read (a host sync) where it can stop
             err = compression_errors(r, rho0)
+            if best.read(err, v, kappa):
+                return *best.state, k, best.err
             if k >= max_iterations or err[0] < eta:
                 return v, kappa, k, err
         kappa = (kappa + gain * r).clamp_min(0.0)

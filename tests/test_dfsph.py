@@ -9,8 +9,11 @@ import pytest
 import torch
 
 from sphgraph.nodes.density import summation_density
-from sphgraph.nodes.dfsph import DfsphSolver, PairGradients, density_rate, dfsph_alpha, \
+from sphgraph.nodes.dfsph import Best, DfsphSolver, PairGradients, density_rate, dfsph_alpha, \
     prototype_denominator, solve_density, solve_divergence
+from sphgraph.nodes.solvers import density_errors
+from sphgraph.runtime.bench.common import GRAPHS, scene
+from sphgraph.runtime.session import prepare, run_graph
 from tests.helpers import ctx, fluid_box, neighbours, tank
 
 S = 0.01
@@ -190,4 +193,33 @@ def test_relaxation_makes_the_jacobi_iteration_converge():
     _, _, k, (mean, _) = results[0.5]
     assert k < 30 and mean < 1e-4
     _, _, k, (mean, _) = results[1.0]
-    assert k == 100 and mean > 0.03           # worse than where it started
+    # it diverges: the guard (dfsph.Best) stops it long before max_iterations, at its best
+    # iterate, still far over the tolerance (without the guard it ran 100 iterations and ended
+    # worse than where it started)
+    assert k < 60 and 1e-3 < mean < 0.0276
+
+
+def test_a_diverging_jacobi_iteration_stops_at_its_best_iterate():
+    best = Best()
+    errors = [(0.0030, 0.020), (0.0020, 0.030), (0.0022, 0.090), (0.0037, 0.170)]
+    assert [best.read(e, k) for k, e in enumerate(errors)] == [False, False, False, True]
+    assert best.err == (0.0020, 0.030) and best.state == (1,)
+    assert Best().read((float("nan"), float("nan")))
+
+
+def test_dfsph_survives_the_splash_preview_at_twice_its_step():
+    """At 4 ms steps (twice the preview's max_dt) the divergence solve of the splash preview
+    met a mode it amplifies 3.5x per iteration and ended in NaN at t = 0.14 s; with the guard
+    the run goes on, the density error bounded."""
+    spec = scene(GRAPHS / "splash_preview.json", "dfsph")
+    spec.run.end_time = 0.16
+    spec.node("solver").params["max_dt"] = 0.0042
+    errors = []
+
+    def on_node(node_id, node, outputs, phase, inputs):
+        if phase == "step" and node_id == "solver":
+            errors.append(density_errors(inputs["density"], 1000.0)[0])
+    res = run_graph(None, prepared=prepare(spec, [], source="test"), progress=False,
+                    on_node=on_node)
+    assert res.time == pytest.approx(0.16) and len(errors) == res.steps
+    assert max(errors) < 0.01 and torch.isfinite(res.state["fluid"].v).all()
