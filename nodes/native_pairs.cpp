@@ -76,13 +76,16 @@ template <typename T> struct Vec {
 };
 // The largest entry of an int64 index tensor (INT64_MAX when one is negative), remembered for
 // the tensors seen last: a neighbour list's j and bj are read by a dozen passes a step, and
-// scanning them in every pass cost a quarter of a pass. An entry holds while the tensor's
-// storage lives (a weak reference: that storage cannot be freed and another take its place
-// unnoticed) and until the tensor is written in place (its version counter); inference tensors,
-// which have no version counter, are scanned every time. Called with the GIL held (pybind11's
-// default), so the list needs no lock.
+// scanning them in every pass cost a quarter of a pass. An entry is the tensor itself (a weak
+// reference: while it is held the tensor's memory cannot be freed and another take its place
+// unnoticed), its data pointer and length, and its version counter, which every write through
+// the tensor or a view of it moves; inference tensors, which have no version counter, are
+// scanned every time. The contract: an index is not written behind its own counter's back
+// (through .numpy(), .data or a raw pointer) after a pass has read it; the neighbour search's
+// are never written once built. Called with the GIL held (pybind11's default), so the list
+// needs no lock.
 struct Known {
-  c10::weak_intrusive_ptr<c10::StorageImpl> storage;
+  c10::weak_intrusive_ptr<c10::TensorImpl> tensor;
   const void* data; int64_t numel; int64_t version; int64_t largest;
 };
 constexpr size_t KNOWN_MAX = 16;
@@ -103,16 +106,17 @@ int64_t largest_index(const Tensor& t) {
   if (t.is_inference()) return scan_largest(d, m);
   static std::vector<Known> known;
   const int64_t version = t._version();
-  const c10::StorageImpl* impl = t.storage().unsafeGetStorageImpl();
+  const c10::TensorImpl* impl = t.unsafeGetTensorImpl();
   for (const Known& k : known) {
     if (k.data == d && k.numel == m && k.version == version) {
-      auto alive = k.storage.lock();
+      auto alive = k.tensor.lock();
       if (alive && alive.get() == impl) return k.largest;
     }
   }
   const int64_t largest = scan_largest(d, m);
   if (known.size() >= KNOWN_MAX) known.erase(known.begin());
-  known.push_back({t.storage().getWeakStorageImpl(), d, m, version, largest});
+  known.push_back({c10::weak_intrusive_ptr<c10::TensorImpl>(t.getIntrusivePtr()), d, m, version,
+                   largest});
   return largest;
 }
 
@@ -347,6 +351,7 @@ Tensor continuity(Tensor offsets, Tensor dxt, Tensor c, Tensor i, Tensor j, Tens
       });
     }
     if (!I.d) {    // the receiving particle is the row
+      TORCH_CHECK(J.d || c.numel() == 0, "continuity: no pair index j");
       return row_sums<T, 1>(offsets, c, [&](int64_t k, int64_t p, T* v) {
         const int64_t b = J.d[p];
         v[0] = C[p] * ((V.a0[k] - V.a0[b]) * D.a0[p] + (V.a1[k] - V.a1[b]) * D.a1[p]

@@ -105,7 +105,7 @@ def axis_rows(t: torch.Tensor) -> torch.Tensor:
     DFSPH iterations take a dozen of them per step. Only with the native kernels on (the CPU
     fast path): the pure torch path is the one CUDA runs, and stays the same on every device."""
     if t.device.type == "cpu" and native_on() and not t.requires_grad and t.dim() == 2 \
-            and t.is_contiguous():
+            and t.is_contiguous() and t.dtype in (torch.float32, torch.float64):
         return torch.from_numpy(t.numpy().T.copy())
     return t.t().contiguous()
 

@@ -249,6 +249,12 @@ def test_an_index_checked_once_is_checked_again_after_a_write(ext, monkeypatch):
     view[0] = d["n"]
     with pytest.raises(RuntimeError, match="out of range"):
         pairs.blocked_sum(*args, (d["dpi"], d["h"], -1.0), 3)
+    view[0] = d["j"][5]
+    assert torch.equal(pairs.blocked_sum(*args, (d["dpi"], d["h"], -1.0), 3), good)
+    j.data[7] = d["n"]                 # .data: the same memory, a version counter of its own
+    with pytest.raises(RuntimeError, match="out of range"):   # its own entry, checked afresh
+        pairs.blocked_sum(d["rows"], d["n"], forces.PRESSURE, (d["dxt"], d["r"], d["i"], j.data),
+                          (d["dpi"], d["h"], -1.0), 3)
 
 
 def test_other_dtypes_and_mixed_run_torch(ext, monkeypatch):
