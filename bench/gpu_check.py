@@ -33,6 +33,7 @@ import torch  # noqa: E402
 
 from sphgraph.nodes.boundary import BoxTank  # noqa: E402
 from sphgraph.nodes.density import summation_density  # noqa: E402
+from sphgraph.nodes.dfsph import PairGradients  # noqa: E402
 from sphgraph.nodes.emitters import FluidBox  # noqa: E402
 from sphgraph.nodes.eos import pressure_from_density  # noqa: E402
 from sphgraph.nodes.forces import artificial_viscosity, pressure_acceleration  # noqa: E402
@@ -178,8 +179,8 @@ def check_agreement(device: str, n: int, steps: int, skin: float, budget_s: floa
 
 def check_triton(device: str, n: int) -> bool:
     """The Triton kernels (nodes/triton_pairs.py) against the torch path on the device: the
-    summation density and the pressure acceleration of the check scene, relative error and time
-    of each (fastest of 5).
+    summation density, the pressure acceleration and DFSPH's continuity density rate of the
+    check scene, relative error and time of each (fastest of 5).
     Skipped (reported) without CUDA or without Triton."""
     import importlib.util
     if torch.device(device).type != "cuda" or importlib.util.find_spec("triton") is None:
@@ -194,8 +195,11 @@ def check_triton(device: str, n: int) -> bool:
     dev = torch.device(device)
     rho = summation_density(pd, nb, bd)
     pressure = 1e3 * (1.0 + pd.x[:, 1])
+    grads = PairGradients(pd, nb, bd)
+    velocity = torch.stack([torch.sin(7.0 * pd.x[:, 1]), pd.x[:, 0], -pd.x[:, 2]], dim=1)
     sums = {"density": lambda: summation_density(pd, nb, bd),
-            "pressure": lambda: pressure_acceleration(pd, nb, bd, rho, pressure)}
+            "pressure": lambda: pressure_acceleration(pd, nb, bd, rho, pressure),
+            "continuity": lambda: grads.density_rate(velocity)}
     ok = True
     for what, fn in sums.items():
         times, values = {}, {}
@@ -212,7 +216,7 @@ def check_triton(device: str, n: int) -> bool:
         os.environ["SPHGRAPH_TRITON"] = "0"
         err = rel_err(values["triton"], values["torch"])
         ok &= err <= 1e-5
-        emit("triton_density" if what == "density" else "triton_pressure", device=device,
+        emit(f"triton_{what}", device=device,
              particles=pd.n, pairs=nb.pairs, max_rel_err=err, tolerance=1e-5,
              passed=err <= 1e-5, torch_ms=round(1e3 * times["torch"], 3),
              triton_ms=round(1e3 * times["triton"], 3))

@@ -71,6 +71,7 @@ import torch
 from pydantic import Field
 
 from sphgraph.graph import Node
+from sphgraph.nodes import triton_pairs
 from sphgraph.nodes.forces import pressure_acceleration, pressure_scales
 from sphgraph.nodes.kernels import poly6_grad_scale, spiky_grad_scale, \
     spiky_gradient_normalisation
@@ -171,6 +172,12 @@ class PairGradients:
         """Drho_i/Dt = sum_j m (v_i - v_j) . gradW_ij + sum_b psi_b v_i . gradW_ib."""
         nb, n = self.nb, self.p.n
         vt = axis_rows(v)
+        if triton_pairs.enabled(v.device):      # opt-in (SPHGRAPH_TRITON): nodes/triton_pairs
+            d = triton_pairs.continuity_row_sums(nb.rows.offsets, nb.j, nb.dx, self.cp, vt)
+            if self.walls:
+                d = d + triton_pairs.continuity_row_sums(nb.wall_rows.offsets, None, nb.bdx,
+                                                         self.cb, vt)
+            return d
         d = blocked_sum(nb.rows, n, CONTINUITY, (nb.dx.t(), self.cp, nb.i, nb.j), (vt,), None)
         if self.walls:
             d = d + blocked_sum(nb.wall_rows, n, CONTINUITY_WALL, (nb.bdx.t(), self.cb, nb.bi),

@@ -6,8 +6,10 @@ kernels do one sum in one pass over the receiving particles' rows, as the C++ ke
 program per row, walking its run of the (row-sorted) pair list in blocks of ``BLOCK`` pairs.
 
 What is here: the summation density's two sums (:mod:`nodes.density`: the fluid pairs' poly6
-and the walls' psi-weighted poly6) and the fluid pairs' pressure acceleration
-(:func:`nodes.forces.pressure_acceleration`; its wall terms stay torch). They are written for
+and the walls' psi-weighted poly6), the fluid pairs' pressure acceleration
+(:func:`nodes.forces.pressure_acceleration`; its wall terms stay torch) and DFSPH's density rate
+by the continuity equation, fluid and wall pairs (:mod:`nodes.dfsph`, the sum its Jacobi
+iterations evaluate most often). They are written for
 Triton's interpreter too (``TRITON_INTERPRET=1``), which runs them on CPU tensors: the tests
 compare them there with the torch path (float32 rounding apart: the sums run in another
 order). They run only when asked for, ``SPHGRAPH_TRITON=1`` on a CUDA device (no GPU was
@@ -110,7 +112,34 @@ def _kernels(interpret: bool):
         tl.store(out + 3 * i + 1, tl.sum(ay, axis=0))
         tl.store(out + 3 * i + 2, tl.sum(az, axis=0))
 
-    return poly6_rows, pressure_rows
+    @triton.jit
+    def continuity_rows(offsets, j, dxt, stride, c, vt, vstride, out, WALL: tl.constexpr,
+                        BLOCK: tl.constexpr):
+        # out[i] = sum over row i's pairs of c_ij (v_i - v_j) . dx_ij (nodes.dfsph.
+        # _continuity_body), or with WALL c_ib v_i . dx_ib (the wall samples at rest)
+        i = tl.program_id(0)
+        start = tl.load(offsets + i)
+        end = tl.load(offsets + i + 1)
+        vx = tl.load(vt + i)
+        vy = tl.load(vt + vstride + i)
+        vz = tl.load(vt + 2 * vstride + i)
+        acc = tl.zeros([BLOCK], dtype=tl.float32)
+        for k in range(start, end, BLOCK):
+            at = k + tl.arange(0, BLOCK)
+            inside = at < end
+            ux, uy, uz = vx, vy, vz
+            if not WALL:
+                jk = tl.load(j + at, mask=inside, other=0)
+                ux = vx - tl.load(vt + jk, mask=inside, other=0.0)
+                uy = vy - tl.load(vt + vstride + jk, mask=inside, other=0.0)
+                uz = vz - tl.load(vt + 2 * vstride + jk, mask=inside, other=0.0)
+            dot = ux * tl.load(dxt + at, mask=inside, other=0.0) \
+                + uy * tl.load(dxt + stride + at, mask=inside, other=0.0) \
+                + uz * tl.load(dxt + 2 * stride + at, mask=inside, other=0.0)
+            acc += tl.where(inside, tl.load(c + at, mask=inside, other=0.0) * dot, 0.0)
+        tl.store(out + i, tl.sum(acc, axis=0))
+
+    return poly6_rows, pressure_rows, continuity_rows
 
 
 def _poly6(offsets: torch.Tensor, r: torch.Tensor, bj: torch.Tensor | None,
@@ -152,4 +181,22 @@ def pressure_row_sums(offsets: torch.Tensor, j: torch.Tensor, dx: torch.Tensor, 
         kernel[(n,)](offsets.contiguous(), j.contiguous(), dxt, dxt.shape[1],
                      r.float().contiguous(), dpi.float().contiguous(), out, float(h), float(c),
                      float(floor), BLOCK=BLOCK)
+    return out
+
+
+def continuity_row_sums(offsets: torch.Tensor, j: torch.Tensor | None, dx: torch.Tensor,
+                        c: torch.Tensor, vt: torch.Tensor) -> torch.Tensor:
+    """(n,) sum_j c_ij (v_i - v_j) . dx_ij over each row's fluid pairs, or with ``j`` None
+    sum_b c_ib v_i . dx_ib over its wall pairs (``dx``: (P, 3), any strides; ``c``: (P,) the
+    pair's m gradW / |dx| factor; ``vt``: (3, n) velocities as rows)."""
+    kernel = _kernels(mode() == "interpret")[2]
+    n = offsets.numel() - 1
+    out = torch.empty(n, dtype=torch.float32, device=offsets.device)
+    if n:
+        dxt = dx.t().float().contiguous()
+        vt = vt.float().contiguous()
+        wall = j is None
+        c = c.float().contiguous()
+        kernel[(n,)](offsets.contiguous(), c if wall else j.contiguous(), dxt, dxt.shape[1], c,
+                     vt, vt.shape[1], out, WALL=wall, BLOCK=BLOCK)
     return out

@@ -88,3 +88,57 @@ def test_the_pressure_acceleration_is_the_torch_one(interpret, monkeypatch, wall
     got = pressure_acceleration(p, nb, b, rho, pressure)
     scale = float(want.norm(dim=-1).max())
     assert scale > 0 and float((got - want).norm(dim=-1).max()) <= 1e-5 * scale
+
+
+@pytest.mark.parametrize("walls", [False, True])
+def test_the_continuity_density_rate_is_the_torch_one(interpret, monkeypatch, walls):
+    """DFSPH's density rate by the continuity equation (fluid pairs, and the wall samples at
+    rest) through Triton, on a block moving with a velocity that varies from particle to
+    particle."""
+    from dataclasses import replace
+
+    from sphgraph.nodes.dfsph import PairGradients
+    p = fluid_box((0.0, 0.0, 0.0), (0.06, 0.05, 0.04), 0.01)
+    g = torch.Generator().manual_seed(3)
+    p = replace(p, v=torch.randn(p.n, 3, generator=g))
+    b = tank(p, (0.0, 0.0, 0.0), (0.1, 0.1, 0.1)) if walls else None
+    nb = neighbours(p, b)
+    assert (nb.bi.numel() > 0) == walls
+    monkeypatch.setenv("SPHGRAPH_TRITON", "0")
+    grads = PairGradients(p, nb, b)
+    want = grads.density_rate(p.v)
+    monkeypatch.setenv("SPHGRAPH_TRITON", "interpret")
+    got = grads.density_rate(p.v)
+    scale = float(want.abs().max())
+    assert scale > 0 and float((got - want).abs().max()) <= 1e-5 * scale
+    if walls:      # the wall term is there: without it the rate differs
+        wall_only = grads.density_rate(p.v) - triton_pairs.continuity_row_sums(
+            nb.rows.offsets, nb.j, nb.dx, grads.cp, p.v.t().contiguous())
+        assert float(wall_only.abs().max()) > 1e-3 * scale
+
+
+def test_a_dfsph_step_through_triton_is_the_torch_step(interpret, monkeypatch):
+    """The whole DFSPH step (its divergence and density solves evaluate the continuity rate
+    and the fluid pressure through Triton) against the torch path, on a compressed block."""
+    from dataclasses import replace
+
+    from sphgraph.nodes.dfsph import DfsphSolver
+    from tests.helpers import ctx
+    p = fluid_box((0.02, 0.0, 0.02), (0.06, 0.05, 0.06), 0.01)
+    centre = p.x.mean(0)
+    p = replace(p, x=centre + 0.97 * (p.x - centre), v=0.1 * torch.ones(p.n, 3))
+    b = tank(p, (0.0, 0.0, 0.0), (0.1, 0.1, 0.1))
+    nb = neighbours(p, b)
+    out = {}
+    for flag in ("0", "interpret"):
+        monkeypatch.setenv("SPHGRAPH_TRITON", flag)
+        node = DfsphSolver("solver", DfsphSolver.Params(eta=1e-4))
+        c = ctx()
+        node.setup(c)
+        rho = summation_density(p, nb, b)
+        res = node.run(c, p, nb, rho, [torch.zeros_like(p.x)], boundary=b)
+        out[flag] = (res["accel"], node.stats.last["iterations"])
+    (want, k_torch), (got, k_triton) = out["0"], out["interpret"]
+    assert k_torch == k_triton and k_torch >= 2
+    scale = float(want.norm(dim=-1).max())
+    assert scale > 0 and float((got - want).norm(dim=-1).max()) <= 1e-4 * scale
