@@ -66,6 +66,28 @@ def test_random_cross(dtype, n, m):
         both_widths(q, s, r)
 
 
+def test_the_sources_of_a_cross_search_are_kept_only_while_unchanged():
+    """A cross search keeps its sources' side (the walls are searched against every step's
+    fluid): the pairs stay the brute force's when the same sources come again, when they are
+    written in place, through a view, when the radius changes, and for new queries."""
+    g = torch.Generator().manual_seed(5)
+    s = torch.rand(3000, 3, generator=g)
+    for step in range(3):                          # the same sources, other queries
+        q = torch.rand(700, 3, generator=g)
+        both_widths(q, s, 0.06)
+    both_widths(q, s, 0.09)                        # another radius
+    s[:1500] += 0.01                               # in place: its version counter moves
+    both_widths(q, s, 0.06)
+    view = s[100:]
+    view.mul_(0.5)                                 # through a view
+    both_widths(q, s, 0.06)
+    fresh = s.clone()                              # the same values in a new tensor
+    assert_same(radius_pairs_native(q, fresh, 0.06), radius_pairs_native(q, s, 0.06))
+    s[5] = float("nan")                            # a write the kept sources must not hide
+    with pytest.raises(ValueError):
+        radius_pairs_native(q, s, 0.06)
+
+
 def test_clustered_points():
     g = torch.Generator().manual_seed(3)
     centres = torch.rand(6, 3, generator=g) * 8.0

@@ -28,7 +28,9 @@
 // offset (prefix sum of the counts), on transparent huge pages where the OS offers them.
 //
 // A cross search skips queries farther than r' (plus two cells) from the sources' bounding box
-// along some axis: any position, however far or large, is safe. Memory is linear in N, M and
+// along some axis: any position, however far or large, is safe. Its sources' side (grid, sorted
+// sources, cell table) is kept for the source tensors seen last (KeptSources: a boundary's
+// static wall samples are searched against every step's fluid), so it sorts only its queries. Memory is linear in N, M and
 // the number of pairs (the hits are held once as index_t, once in the int64 output).
 #include <torch/extension.h>
 
@@ -45,6 +47,7 @@
 #include <cstdint>
 #include <exception>
 #include <limits>
+#include <memory>
 #include <tuple>
 #include <vector>
 
@@ -180,6 +183,155 @@ void parallel_blocks(int64_t nblocks, const F& body) {
   if (error) std::rethrow_exception(error);
 }
 
+// The sources' side of a search: the grid, the sources sorted by cell (their coordinates one
+// array per axis, padded by LANES zeros for the masked tail of a range, and the source index of
+// each) and the cell table.
+template <typename scalar_t, typename index_t>
+struct Sources {
+  Grid g;
+  Table<index_t> table;
+  std::vector<index_t> order;             // sorted position -> source index
+  std::vector<scalar_t> sx, sy, sz;
+  std::vector<index_t> sj;
+
+  Sources(const scalar_t* s, int64_t ns, double r) {
+    // bounds of the sources (float64)
+    double lo[3], hi[3];
+    for (int a = 0; a < 3; ++a) {
+      lo[a] = std::numeric_limits<double>::infinity();
+      hi[a] = -lo[a];
+    }
+    for (int64_t k = 0; k < ns; ++k) {
+      for (int a = 0; a < 3; ++a) {
+        double v = static_cast<double>(s[3 * k + a]);
+        lo[a] = std::min(lo[a], v);
+        hi[a] = std::max(hi[a], v);
+      }
+    }
+    double max_abs = 0.0;
+    for (int a = 0; a < 3; ++a) max_abs = std::max({max_abs, std::fabs(lo[a]), std::fabs(hi[a])});
+    const double rp = padded_radius(r, std::numeric_limits<scalar_t>::epsilon(), max_abs);
+
+    double ext[3] = {hi[0] - lo[0], hi[1] - lo[1], hi[2] - lo[2]};
+    g.mj = static_cast<int>(std::max_element(ext, ext + 3) - ext);
+    g.ay = (g.mj + 1) % 3;
+    g.az = (g.mj + 2) % 3;
+    auto set_axis = [&](int a, double size, double reach) {
+      g.size[a] = size;
+      g.reach[a] = reach;
+      g.origin[a] = std::floor(lo[a] / size);
+      g.n[a] = static_cast<int64_t>(std::floor(hi[a] / size) - g.origin[a]) + 1;
+    };
+    set_axis(g.ay, rp / K, K);
+    set_axis(g.az, rp / K, K);
+    const double budget = 4.0 * static_cast<double>(ns) + 1048576.0;
+    g.dense = false;
+    for (int D = 8; D >= 1; D /= 2) {
+      set_axis(g.mj, rp / D, D);
+      if (static_cast<double>(g.n[0]) * g.n[1] * g.n[2] <= budget) {
+        g.dense = true;
+        break;
+      }
+    }
+    if (!g.dense) set_axis(g.mj, rp / K, K);
+
+    // sort the sources by cell
+    order.resize(ns);
+    const int64_t nx = g.n[g.mj], ny = g.n[g.ay];
+    if (g.dense) {
+      const int64_t ncells = g.n[0] * g.n[1] * g.n[2];
+      std::vector<int64_t> key(ns);
+  #pragma omp parallel for schedule(static)
+      for (int64_t k = 0; k < ns; ++k) {
+        const scalar_t* p = s + 3 * k;
+        key[k] = (g.cell(p[g.az], g.az) * ny + g.cell(p[g.ay], g.ay)) * nx + g.cell(p[g.mj], g.mj);
+      }
+      table.start.assign(ncells + 1, 0);
+      for (int64_t k = 0; k < ns; ++k) ++table.start[key[k] + 1];
+      for (int64_t c = 0; c < ncells; ++c) table.start[c + 1] += table.start[c];
+      std::vector<index_t> next(table.start.begin(), table.start.end() - 1);
+      for (int64_t k = 0; k < ns; ++k) order[next[key[k]]++] = static_cast<index_t>(k);
+    } else {
+      std::vector<Key3> key(ns);
+  #pragma omp parallel for schedule(static)
+      for (int64_t k = 0; k < ns; ++k) {
+        const scalar_t* p = s + 3 * k;
+        key[k] = Key3{g.cell(p[g.az], g.az), g.cell(p[g.ay], g.ay), g.cell(p[g.mj], g.mj)};
+      }
+      for (int64_t k = 0; k < ns; ++k) order[k] = static_cast<index_t>(k);
+      std::sort(order.begin(), order.end(), [&](index_t a, index_t b) {
+        return key[a] < key[b] || (key[a] == key[b] && a < b);
+      });
+      for (int64_t k = 0; k < ns; ++k) {
+        const Key3& c = key[order[k]];
+        if (table.cells.empty() || table.cells.back() != c) {
+          table.cells.push_back(c);
+          table.start.push_back(static_cast<index_t>(k));
+        }
+      }
+      table.start.push_back(static_cast<index_t>(ns));
+    }
+    // sorted source coordinates, one array per axis
+    // (padded by LANES zeros for the masked tail of a range), and the source index of each
+    sx.assign(ns + LANES, 0);
+    sy.assign(ns + LANES, 0);
+    sz.assign(ns + LANES, 0);
+    sj.assign(ns + LANES, 0);
+  #pragma omp parallel for schedule(static)
+    for (int64_t k = 0; k < ns; ++k) {
+      const scalar_t* p = s + 3 * static_cast<int64_t>(order[k]);
+      sx[k] = p[0];
+      sy[k] = p[1];
+      sz[k] = p[2];
+      sj[k] = order[k];
+    }
+  }
+};
+
+// The sources of the last cross searches (a boundary's static wall samples, searched against
+// every step's fluid): their side of the search is kept while the tensor lives (a weak
+// reference: its memory cannot be freed and another take its place unnoticed) and until it is
+// written (its version counter), for the same radius, so that such a search sorts only its
+// queries. Inference tensors, which have no version counter, are not kept. Called with the GIL
+// held (pybind11's default), so the list needs no lock.
+template <typename scalar_t, typename index_t>
+struct KeptSources {
+  c10::weak_intrusive_ptr<c10::TensorImpl> tensor;
+  const void* data; int64_t numel; int64_t version; double r;
+  std::shared_ptr<const Sources<scalar_t, index_t>> sources;
+};
+constexpr size_t KEPT_SOURCES = 4;
+
+template <typename scalar_t, typename index_t>
+std::vector<KeptSources<scalar_t, index_t>>& kept_list() {
+  static std::vector<KeptSources<scalar_t, index_t>> kept;
+  return kept;
+}
+
+template <typename scalar_t, typename index_t>
+std::shared_ptr<const Sources<scalar_t, index_t>> kept_sources(const at::Tensor& t, double r) {
+  if (t.is_inference()) return nullptr;
+  const auto& kept = kept_list<scalar_t, index_t>();
+  const int64_t version = t._version();
+  for (const auto& k : kept) {
+    if (k.data == t.data_ptr() && k.numel == t.numel() && k.version == version && k.r == r) {
+      auto alive = k.tensor.lock();
+      if (alive && alive.get() == t.unsafeGetTensorImpl()) return k.sources;
+    }
+  }
+  return nullptr;
+}
+
+template <typename scalar_t, typename index_t>
+void keep_sources(const at::Tensor& t, double r,
+                  std::shared_ptr<const Sources<scalar_t, index_t>> sources) {
+  if (t.is_inference()) return;
+  auto& kept = kept_list<scalar_t, index_t>();
+  if (kept.size() >= KEPT_SOURCES) kept.erase(kept.begin());
+  kept.push_back({c10::weak_intrusive_ptr<c10::TensorImpl>(t.getIntrusivePtr()), t.data_ptr(),
+                  t.numel(), t._version(), r, std::move(sources)});
+}
+
 template <typename scalar_t, typename index_t>
 std::tuple<at::Tensor, at::Tensor, int64_t> search(const at::Tensor& query_t,
                                                    const at::Tensor& source_t, bool self_search,
@@ -195,99 +347,22 @@ std::tuple<at::Tensor, at::Tensor, int64_t> search(const at::Tensor& query_t,
   // finiteness first (status 1: query, 2: source), as the other backends validate before
   // looking at sizes
   if (count_nonfinite(q, nq)) return empty(1);
-  if (!self_search && count_nonfinite(s, ns)) return empty(2);
+  std::shared_ptr<const Sources<scalar_t, index_t>> src =
+      self_search ? nullptr : kept_sources<scalar_t, index_t>(source_t, r);
+  if (!src && !self_search && count_nonfinite(s, ns)) return empty(2);
   if (nq == 0 || ns == 0) return empty(0);
-
-  // bounds of the sources (float64)
-  double lo[3], hi[3];
-  for (int a = 0; a < 3; ++a) {
-    lo[a] = std::numeric_limits<double>::infinity();
-    hi[a] = -lo[a];
+  if (!src) {
+    src = std::make_shared<const Sources<scalar_t, index_t>>(s, ns, r);
+    if (!self_search) keep_sources<scalar_t, index_t>(source_t, r, src);
   }
-  for (int64_t k = 0; k < ns; ++k) {
-    for (int a = 0; a < 3; ++a) {
-      double v = static_cast<double>(s[3 * k + a]);
-      lo[a] = std::min(lo[a], v);
-      hi[a] = std::max(hi[a], v);
-    }
-  }
-  double max_abs = 0.0;
-  for (int a = 0; a < 3; ++a) max_abs = std::max({max_abs, std::fabs(lo[a]), std::fabs(hi[a])});
-  const double rp = padded_radius(r, std::numeric_limits<scalar_t>::epsilon(), max_abs);
-
-  Grid g;
-  double ext[3] = {hi[0] - lo[0], hi[1] - lo[1], hi[2] - lo[2]};
-  g.mj = static_cast<int>(std::max_element(ext, ext + 3) - ext);
-  g.ay = (g.mj + 1) % 3;
-  g.az = (g.mj + 2) % 3;
-  auto set_axis = [&](int a, double size, double reach) {
-    g.size[a] = size;
-    g.reach[a] = reach;
-    g.origin[a] = std::floor(lo[a] / size);
-    g.n[a] = static_cast<int64_t>(std::floor(hi[a] / size) - g.origin[a]) + 1;
-  };
-  set_axis(g.ay, rp / K, K);
-  set_axis(g.az, rp / K, K);
-  const double budget = 4.0 * static_cast<double>(ns) + 1048576.0;
-  g.dense = false;
-  for (int D = 8; D >= 1; D /= 2) {
-    set_axis(g.mj, rp / D, D);
-    if (static_cast<double>(g.n[0]) * g.n[1] * g.n[2] <= budget) {
-      g.dense = true;
-      break;
-    }
-  }
-  if (!g.dense) set_axis(g.mj, rp / K, K);
-
-  // sort the sources by cell
-  std::vector<index_t> order(ns);           // sorted position -> source index
-  Table<index_t> table;
+  const Grid& g = src->g;
+  const Table<index_t>& table = src->table;
+  const std::vector<index_t>& order = src->order;
+  const std::vector<scalar_t>& sx = src->sx;
+  const std::vector<scalar_t>& sy = src->sy;
+  const std::vector<scalar_t>& sz = src->sz;
+  const std::vector<index_t>& sj = src->sj;
   const int64_t nx = g.n[g.mj], ny = g.n[g.ay];
-  if (g.dense) {
-    const int64_t ncells = g.n[0] * g.n[1] * g.n[2];
-    std::vector<int64_t> key(ns);
-#pragma omp parallel for schedule(static)
-    for (int64_t k = 0; k < ns; ++k) {
-      const scalar_t* p = s + 3 * k;
-      key[k] = (g.cell(p[g.az], g.az) * ny + g.cell(p[g.ay], g.ay)) * nx + g.cell(p[g.mj], g.mj);
-    }
-    table.start.assign(ncells + 1, 0);
-    for (int64_t k = 0; k < ns; ++k) ++table.start[key[k] + 1];
-    for (int64_t c = 0; c < ncells; ++c) table.start[c + 1] += table.start[c];
-    std::vector<index_t> next(table.start.begin(), table.start.end() - 1);
-    for (int64_t k = 0; k < ns; ++k) order[next[key[k]]++] = static_cast<index_t>(k);
-  } else {
-    std::vector<Key3> key(ns);
-#pragma omp parallel for schedule(static)
-    for (int64_t k = 0; k < ns; ++k) {
-      const scalar_t* p = s + 3 * k;
-      key[k] = Key3{g.cell(p[g.az], g.az), g.cell(p[g.ay], g.ay), g.cell(p[g.mj], g.mj)};
-    }
-    for (int64_t k = 0; k < ns; ++k) order[k] = static_cast<index_t>(k);
-    std::sort(order.begin(), order.end(), [&](index_t a, index_t b) {
-      return key[a] < key[b] || (key[a] == key[b] && a < b);
-    });
-    for (int64_t k = 0; k < ns; ++k) {
-      const Key3& c = key[order[k]];
-      if (table.cells.empty() || table.cells.back() != c) {
-        table.cells.push_back(c);
-        table.start.push_back(static_cast<index_t>(k));
-      }
-    }
-    table.start.push_back(static_cast<index_t>(ns));
-  }
-  // sorted source coordinates, one array per axis
-  // (padded by LANES zeros for the masked tail of a range), and the source index of each
-  std::vector<scalar_t> sx(ns + LANES, 0), sy(ns + LANES, 0), sz(ns + LANES, 0);
-  std::vector<index_t> sj(ns + LANES, 0);
-#pragma omp parallel for schedule(static)
-  for (int64_t k = 0; k < ns; ++k) {
-    const scalar_t* p = s + 3 * static_cast<int64_t>(order[k]);
-    sx[k] = p[0];
-    sy[k] = p[1];
-    sz[k] = p[2];
-    sj[k] = order[k];
-  }
 
   // the queries in cell order (a self search: the sorted sources); a cross search leaves out
   // queries out of reach of the bounding box
