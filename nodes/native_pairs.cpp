@@ -415,6 +415,28 @@ Tensor pair_scale(Tensor r, int64_t rule, double h_, double c_, double eps_, boo
   return out;
 }
 
+// The (n + 1,) run offsets of a sorted int64 index with values in [0, n): offsets[k] is the
+// first position whose value is at least k (torch.searchsorted's left bound, in one pass over
+// the index instead of a binary search per row). An empty tensor when the index is not sorted
+// or out of range: the caller then searches as before.
+Tensor row_offsets(Tensor index, int64_t n) {
+  TORCH_CHECK(index.dim() == 1 && index.scalar_type() == torch::kInt64 && n >= 0,
+              "row_offsets: (P,) int64 and n >= 0");
+  Tensor idx = index.contiguous();
+  const int64_t P = idx.numel();
+  const int64_t* d = idx.data_ptr<int64_t>();
+  Tensor out = torch::empty({n + 1}, idx.options());
+  int64_t* o = out.data_ptr<int64_t>();
+  int64_t k = 0;
+  for (int64_t p = 0; p < P; ++p) {
+    const int64_t v = d[p];
+    if (v < 0 || v >= n || (p && v < d[p - 1])) return idx.slice(0, 0, 0);
+    while (k <= v) o[k++] = p;
+  }
+  while (k <= n) o[k++] = P;
+  return out;
+}
+
 // dx = xa[a] - xb[b] stored as (3, P) rows, r = sqrt((dx^2 + dy^2) + dz^2)
 std::vector<Tensor> geometry(Tensor xa, Tensor a, Tensor xb, Tensor b) {
   TORCH_CHECK(xa.dim() == 2 && xa.size(1) == 3 && xb.dim() == 2 && xb.size(1) == 3,
@@ -459,5 +481,6 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("continuity", &continuity);
   m.def("alpha_sums", &alpha_sums);
   m.def("pair_scale", &pair_scale);
+  m.def("row_offsets", &row_offsets);
   m.def("geometry", &geometry);
 }

@@ -187,6 +187,21 @@ def scale(name: str, r: torch.Tensor, h: float, factor: float | None):
                           1.0 if factor is None else factor)
 
 
+def row_offsets(index: torch.Tensor, n: int) -> torch.Tensor | None:
+    """The run offsets of a sorted CPU int64 index (``nodes.rows.Rows.offsets``) in one native
+    pass, the same as ``torch.searchsorted(index, arange(n + 1))``; None when this call is not
+    for the native path (off, another device, no extension) or the index is not sorted and in
+    [0, n)."""
+    if not enabled() or index.device.type != "cpu" or index.dtype != torch.int64 \
+            or index.dim() != 1:
+        return None
+    ext = extension()
+    if ext is None:
+        return None
+    out = ext.row_offsets(index, n)
+    return out if out.numel() == n + 1 else None
+
+
 def geometry(xa: torch.Tensor, a: torch.Tensor, xb: torch.Tensor, b: torch.Tensor):
     """Native ``pair_geometry``: (dx as a (P, 3) view of (3, P) rows, r), or None."""
     if not _usable((xa, a, xb, b)) or xa.dim() != 2 or xb.dim() != 2 or a.shape != b.shape \

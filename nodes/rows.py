@@ -35,7 +35,12 @@ class Rows:
 
     @cached_property
     def offsets(self) -> torch.Tensor:
-        """(n + 1,) start of each row's run; ``offsets[n]`` is P."""
+        """(n + 1,) start of each row's run; ``offsets[n]`` is P. On the CPU one native pass
+        over the index (nodes.native_pairs.row_offsets), else a binary search per row."""
+        from sphgraph.nodes import native_pairs     # the native kernels need nothing of Rows
+        out = native_pairs.row_offsets(self.index, self.n)
+        if out is not None:
+            return out
         bounds = torch.arange(self.n + 1, dtype=self.index.dtype, device=self.index.device)
         return torch.searchsorted(self.index, bounds)
 

@@ -437,3 +437,23 @@ def test_pair_scales_match_torch(ext, monkeypatch, dtype, factor):
         assert got is not None and got.dtype == dtype, scale.native
         assert want.abs().max() > 0 and (want == 0).any(), scale.native
         assert torch.equal(got, want), f"{scale.native}: max error {(got - want).abs().max():.3g}"
+
+
+def test_row_offsets_are_searchsorteds(ext, monkeypatch):
+    """Rows.offsets on the native path: one pass over the sorted index, the same offsets as
+    torch.searchsorted (empty rows at the start, inside and at the end; no pairs at all); an
+    index not sorted or out of range is left to searchsorted."""
+    monkeypatch.setenv("SPHGRAPH_NATIVE", "1")
+    g = torch.Generator().manual_seed(4)
+    for n, p in ((1, 0), (5, 0), (40, 300), (700, 9000)):
+        draws = torch.randint(3, max(n - 2, 4), (p,), generator=g).clamp_max(n - 1)
+        index = torch.sort(draws).values
+        want = torch.searchsorted(index, torch.arange(n + 1))
+        got = native.row_offsets(index, n)
+        assert got is not None and torch.equal(got, want), (n, p)
+        assert torch.equal(Rows(index, n).offsets, want)
+    assert native.row_offsets(torch.tensor([0, 2, 1]), 3) is None        # not sorted
+    assert native.row_offsets(torch.tensor([0, 1, 3]), 3) is None        # out of range
+    assert native.row_offsets(torch.tensor([-1, 0]), 3) is None
+    monkeypatch.setenv("SPHGRAPH_NATIVE", "0")
+    assert native.row_offsets(torch.tensor([0, 1]), 3) is None           # off: searchsorted
