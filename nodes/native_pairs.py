@@ -190,8 +190,9 @@ def scale(name: str, r: torch.Tensor, h: float, factor: float | None):
 def row_offsets(index: torch.Tensor, n: int) -> torch.Tensor | None:
     """The run offsets of a sorted CPU int64 index (``nodes.rows.Rows.offsets``) in one native
     pass, the same as ``torch.searchsorted(index, arange(n + 1))``; None when this call is not
-    for the native path (off, another device, no extension) or the index is not sorted and in
-    [0, n)."""
+    for the native path (``SPHGRAPH_NATIVE=0``, another device, no extension) or the index is
+    not sorted and in [0, n). Integers only, so ``SPHGRAPH_COMPILE`` (which keeps the pair sums'
+    arithmetic in torch) does not turn it off."""
     if not enabled() or index.device.type != "cpu" or index.dtype != torch.int64 \
             or index.dim() != 1:
         return None

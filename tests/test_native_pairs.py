@@ -452,6 +452,11 @@ def test_row_offsets_are_searchsorteds(ext, monkeypatch):
         got = native.row_offsets(index, n)
         assert got is not None and torch.equal(got, want), (n, p)
         assert torch.equal(Rows(index, n).offsets, want)
+    fixed = [(torch.tensor([0, 0, 3, 3]), 6), (torch.tensor([2]), 3),      # empty rows between,
+             (torch.zeros(0, dtype=torch.int64), 0), (torch.zeros(0, dtype=torch.int64), 4)]
+    for index, n in fixed:                                                  # before and after
+        want = torch.searchsorted(index, torch.arange(n + 1))
+        assert torch.equal(native.row_offsets(index, n), want), (index, n)
     assert native.row_offsets(torch.tensor([0, 2, 1]), 3) is None        # not sorted
     assert native.row_offsets(torch.tensor([0, 1, 3]), 3) is None        # out of range
     assert native.row_offsets(torch.tensor([-1, 0]), 3) is None

@@ -81,8 +81,11 @@ def test_the_sources_of_a_cross_search_are_kept_only_while_unchanged():
     view = s[100:]
     view.mul_(0.5)                                 # through a view
     both_widths(q, s, 0.06)
-    fresh = s.clone()                              # the same values in a new tensor
-    assert_same(radius_pairs_native(q, fresh, 0.06), radius_pairs_native(q, s, 0.06))
+    del view
+    for _ in range(3):              # a dead tensor's memory taken by new sources: not theirs
+        del s
+        s = torch.rand(3000, 3, generator=g)
+        both_widths(q, s, 0.06)
     s[5] = float("nan")                            # a write the kept sources must not hide
     with pytest.raises(ValueError):
         radius_pairs_native(q, s, 0.06)

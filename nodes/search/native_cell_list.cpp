@@ -292,8 +292,11 @@ struct Sources {
 // every step's fluid): their side of the search is kept while the tensor lives (a weak
 // reference: its memory cannot be freed and another take its place unnoticed) and until it is
 // written (its version counter), for the same radius, so that such a search sorts only its
-// queries. Inference tensors, which have no version counter, are not kept. Called with the GIL
-// held (pybind11's default), so the list needs no lock.
+// queries. Inference tensors, which have no version counter, are not kept, and writes the
+// counter does not see (through .numpy(), .data or another alias of the memory) are not seen
+// either: a source tensor is not written behind torch's back between searches (the walls are
+// never written once sampled). An entry whose tensor has died is dropped at the next search.
+// Called with the GIL held (pybind11's default), so the list needs no lock.
 template <typename scalar_t, typename index_t>
 struct KeptSources {
   c10::weak_intrusive_ptr<c10::TensorImpl> tensor;
@@ -327,6 +330,9 @@ void keep_sources(const at::Tensor& t, double r,
                   std::shared_ptr<const Sources<scalar_t, index_t>> sources) {
   if (t.is_inference()) return;
   auto& kept = kept_list<scalar_t, index_t>();
+  kept.erase(std::remove_if(kept.begin(), kept.end(), [](const auto& k) {
+               return k.tensor.expired();
+             }), kept.end());
   if (kept.size() >= KEPT_SOURCES) kept.erase(kept.begin());
   kept.push_back({c10::weak_intrusive_ptr<c10::TensorImpl>(t.getIntrusivePtr()), t.data_ptr(),
                   t.numel(), t._version(), r, std::move(sources)});
