@@ -10,7 +10,8 @@ that the users of the extension report: the native neighbour search raises it, t
 pair kernels warn with it and fall back to torch.
 
 This module depends on nothing else of sphgraph: the extensions are declared here as data
-(:data:`NEIGHBOUR_SEARCH`, :data:`PAIR_KERNELS`, :data:`GUIDE_KERNELS`), and the modules that
+(:data:`NEIGHBOUR_SEARCH`, :data:`PAIR_KERNELS`, :data:`GUIDE_KERNELS`,
+:data:`MATCH_KERNELS`), and the modules that
 use them import them. ``python -m sphgraph.nodes.native_build`` compiles them all now
 (scripts/setup.sh runs it).
 """
@@ -181,6 +182,8 @@ PAIR_KERNELS = Extension("sphgraph_native_pairs", _HERE / "native_pairs.cpp",
                          "native pair kernels")
 GUIDE_KERNELS = Extension("sphgraph_native_guide", _HERE / "control" / "native_guide.cpp",
                           "native guide-grid kernels")
+MATCH_KERNELS = Extension("sphgraph_native_match", _HERE / "control" / "native_match.cpp",
+                          "native match-point kernels")
 
 
 def build_all() -> int:
@@ -189,7 +192,7 @@ def build_all() -> int:
     pays the first build). Exit status 0 either way: the pure-torch paths serve without them."""
     import time
     t0 = time.perf_counter()
-    for ext in (NEIGHBOUR_SEARCH, PAIR_KERNELS, GUIDE_KERNELS):
+    for ext in (NEIGHBOUR_SEARCH, PAIR_KERNELS, GUIDE_KERNELS, MATCH_KERNELS):
         ext.load()
         state = "ready" if ext.module is not None else f"unavailable ({ext.error})"
         print(f"{ext.what}: {state} ({time.perf_counter() - t0:.0f} s)")

@@ -9,8 +9,9 @@ torch (SPHGRAPH_NATIVE=0) with the torch cell-list search.
   then the density pass builds the row blocks, at most 4); WCSPH one (the time step); PCISPH
   and DFSPH one for the time step plus one per convergence test they can stop at (PCISPH:
   iterations - min + 1; DFSPH: divergence iterations + 1, density iterations - min + 1); never
-  more (the first step may add 4: the prototype particle's gradient sums, cached per
-  resolution).
+  more (the first step may add 4: the prototype particle's gradient sums and the pressure
+  gradient's lattice normalisation, cached per resolution, so a test run alone pays them and
+  one after another scene's test may not).
 """
 from __future__ import annotations
 
@@ -91,7 +92,7 @@ def test_host_syncs_per_step_are_bounded(monkeypatch, solver):
             assert s.get(nid, 0) == 0, (nid, s)
         assert s["integrate"] <= 1, s
         if solver == "wcsph":
-            assert s["solver"] <= 1, s
+            assert s["solver"] <= once + 1, s
         elif solver == "pcisph":
             assert s["solver"] <= once + 1 + s["_iterations"] - q.min_iterations + 1, s
         else:

@@ -29,7 +29,7 @@ from dataclasses import dataclass
 
 import torch
 
-from sphgraph.nodes.control.sampling import PointPairs, moments
+from sphgraph.nodes.control.sampling import PointPairs, cross, moments, native_kernels
 from sphgraph.nodes.pairs import gather, sum_to
 
 
@@ -63,10 +63,8 @@ def block_inverses(pp: PointPairs, radius: torch.Tensor) -> torch.Tensor:
     collinear, then gets no rotation it cannot carry: fitting D2 exactly there would kick a
     few edge particles by metres per second."""
     kk = pp.points
-    g2 = pp.g * pp.g
-    w0 = sum_to(pp.k, g2, kk).clamp_min(1e-300)
-    w1 = sum_to(pp.k, g2.unsqueeze(-1) * pp.r, kk)
-    m = sum_to(pp.k, g2.view(-1, 1, 1) * pp.r.unsqueeze(-1) * pp.r.unsqueeze(-2), kk)
+    sums = block_sums(pp)
+    w0, w1, m = sums[:, 0].clamp_min(1e-300), sums[:, 1:4], sums[:, 4:].reshape(kk, 3, 3)
     eye = torch.eye(3, dtype=torch.float64, device=pp.g.device).expand(kk, 3, 3)
     inertia = m.diagonal(dim1=-2, dim2=-1).sum(-1).view(-1, 1, 1) * eye - m
     c = _skew(w1)                                           # upper-right block, C^T = -C
@@ -84,10 +82,38 @@ def block_inverses(pp: PointPairs, radius: torch.Tensor) -> torch.Tensor:
                       torch.cat([top_right.transpose(1, 2), s_inv], -1)], -2)
 
 
+def block_sums(pp: PointPairs) -> torch.Tensor:
+    """(K, 13) per point: sum G^2, sum G^2 r (3), sum G^2 r r^T (9, row-major). On the CPU one
+    native pass (``native_match.cpp``, bit for bit), else :func:`block_sums_torch`."""
+    ext = native_kernels(pp)
+    if ext is None:
+        return block_sums_torch(pp)
+    return ext.block_sums(pp.offsets, pp.p, pp.r, pp.g)
+
+
+def block_sums_torch(pp: PointPairs) -> torch.Tensor:
+    """:func:`block_sums` as tensor operations (any device)."""
+    kk = pp.points
+    g2 = pp.g * pp.g
+    m = sum_to(pp.k, g2.view(-1, 1, 1) * pp.r.unsqueeze(-1) * pp.r.unsqueeze(-2), kk)
+    return torch.cat([sum_to(pp.k, g2, kk).unsqueeze(-1),
+                      sum_to(pp.k, g2.unsqueeze(-1) * pp.r, kk), m.reshape(kk, 9)], -1)
+
+
 def spread(pp: PointPairs, y: torch.Tensor) -> torch.Tensor:
-    """dv (N, 3) of the multipliers y (K, 6): dv_p = sum_k G_kp (lambda_k + cross(r_kp, mu_k))."""
+    """dv (N, 3) of the multipliers y (K, 6): dv_p = sum_k G_kp (lambda_k + cross(r_kp, mu_k)).
+    On the CPU one native pass (``native_match.cpp``, bit for bit), else
+    :func:`spread_torch`."""
+    ext = native_kernels(pp)
+    if ext is None:
+        return spread_torch(pp, y)
+    return ext.spread(pp.offsets, pp.p, pp.r, pp.g, y.contiguous(), pp.particles)
+
+
+def spread_torch(pp: PointPairs, y: torch.Tensor) -> torch.Tensor:
+    """:func:`spread` as tensor operations (any device)."""
     lam, mu = gather(y[:, :3], pp.k), gather(y[:, 3:], pp.k)
-    u = pp.g.unsqueeze(-1) * (lam + torch.linalg.cross(pp.r, mu))
+    u = pp.g.unsqueeze(-1) * (lam + cross(pp.r, mu))
     return sum_to(pp.p, u, pp.particles)
 
 

@@ -1,0 +1,161 @@
+// Native CPU kernels of standard and blended matching (nodes/control/sampling.py,
+// nodes/control/correction.py): the match-point samples, the sums of the correction's
+// preconditioner blocks, and the spread of the conjugate-gradient multipliers to the
+// particles, each as one pass over the (match point, particle) pairs.
+//
+// The pairs come sorted by match point (the radius search's order, kept by the filter that
+// drops pairs beyond a point's own radius): ``offsets`` (K + 1) bounds each point's run. The
+// torch bodies are a few dozen small tensor operations on a few thousand pairs, so their cost
+// is dispatch, not arithmetic; here each is one loop. The arithmetic is the torch body's, in
+// float64, in the same order: every per-pair product as torch forms it (g * v, g * cross(v,
+// r) with sampling.cross's products and differences, (g^2 r_a) r_b), and every sum accumulated
+// from zero in pair order, which is what index_add_ does on the CPU; so the results are bit for
+// bit the torch path's (tests/test_native_match.py). One thread: the sums are tiny and their
+// order is fixed.
+#include <torch/extension.h>
+
+#include <cstdint>
+#include <limits>
+
+namespace {
+
+using torch::Tensor;
+
+void check_pairs(const Tensor& offsets, const Tensor& p, const Tensor& r, const Tensor& g) {
+  TORCH_CHECK(offsets.dtype() == torch::kInt64 && offsets.dim() == 1 && offsets.numel() >= 1,
+              "offsets: int64 (K + 1)");
+  TORCH_CHECK(p.dtype() == torch::kInt64 && p.dim() == 1, "p: int64 (P)");
+  TORCH_CHECK(r.dtype() == torch::kFloat64 && r.dim() == 2 && r.size(1) == 3 &&
+                  r.size(0) == p.size(0),
+              "r: float64 (P, 3)");
+  TORCH_CHECK(g.dtype() == torch::kFloat64 && g.dim() == 1 && g.size(0) == p.size(0),
+              "g: float64 (P)");
+  for (const Tensor* t : {&offsets, &p, &r, &g})
+    TORCH_CHECK(t->device().is_cpu() && t->is_contiguous(), "CPU contiguous tensors");
+  const int64_t* o = offsets.data_ptr<int64_t>();
+  const int64_t kk = offsets.numel() - 1;
+  TORCH_CHECK(o[0] == 0 && o[kk] == p.size(0), "offsets must run from 0 to the pair count");
+  for (int64_t k = 0; k < kk; ++k) TORCH_CHECK(o[k] <= o[k + 1], "offsets must not decrease");
+}
+
+void check_index(const Tensor& p, int64_t n) {
+  const int64_t* pp = p.data_ptr<int64_t>();
+  for (int64_t q = 0; q < p.numel(); ++q)
+    TORCH_CHECK(pp[q] >= 0 && pp[q] < n, "particle index ", pp[q], " out of range [0, ", n, ")");
+}
+
+// sampling.cross(a, b): two products and a difference per component (-ffp-contract=off: no
+// fused multiply-add)
+inline void cross(const double* a, const double* b, double* out) {
+  out[0] = a[1] * b[2] - a[2] * b[1];
+  out[1] = a[2] * b[0] - a[0] * b[2];
+  out[2] = a[0] * b[1] - a[1] * b[0];
+}
+
+// per point: sum_g, max_g (at least 0), sum g v (3), sum g cross(v, r) (3), sum g r (3):
+// (K, 11), v gathered as float64 (sampling.sample and sampling.moments)
+template <typename scalar_t>
+Tensor sample_sums_impl(const Tensor& offsets, const Tensor& p, const Tensor& r, const Tensor& g,
+                        const Tensor& v) {
+  const int64_t kk = offsets.numel() - 1;
+  auto out = torch::zeros({kk, 11}, r.options());
+  const int64_t* o = offsets.data_ptr<int64_t>();
+  const int64_t* pp = p.data_ptr<int64_t>();
+  const double* rr = r.data_ptr<double>();
+  const double* gg = g.data_ptr<double>();
+  const scalar_t* vv = v.data_ptr<scalar_t>();
+  double* res = out.data_ptr<double>();
+  for (int64_t k = 0; k < kk; ++k) {
+    double* s = res + 11 * k;
+    for (int64_t q = o[k]; q < o[k + 1]; ++q) {
+      const double w = gg[q];
+      const double* rq = rr + 3 * q;
+      const double gv[3] = {static_cast<double>(vv[3 * pp[q]]),
+                            static_cast<double>(vv[3 * pp[q] + 1]),
+                            static_cast<double>(vv[3 * pp[q] + 2])};
+      double c[3];
+      cross(gv, rq, c);
+      s[0] += w;
+      s[1] = w > s[1] ? w : s[1];
+      for (int a = 0; a < 3; ++a) {
+        s[2 + a] += w * gv[a];
+        s[5 + a] += w * c[a];
+        s[8 + a] += w * rq[a];
+      }
+    }
+  }
+  return out;
+}
+
+Tensor sample_sums(Tensor offsets, Tensor p, Tensor r, Tensor g, Tensor v) {
+  check_pairs(offsets, p, r, g);
+  TORCH_CHECK(v.device().is_cpu() && v.is_contiguous() && v.dim() == 2 && v.size(1) == 3,
+              "v: CPU contiguous (N, 3)");
+  check_index(p, v.size(0));
+  if (v.scalar_type() == torch::kFloat32) return sample_sums_impl<float>(offsets, p, r, g, v);
+  TORCH_CHECK(v.scalar_type() == torch::kFloat64, "v: float32 or float64");
+  return sample_sums_impl<double>(offsets, p, r, g, v);
+}
+
+// per point: sum g^2 (1), sum g^2 r (3), sum (g^2 r_a) r_b (9, row-major): (K, 13)
+// (correction.block_inverses)
+Tensor block_sums(Tensor offsets, Tensor p, Tensor r, Tensor g) {
+  check_pairs(offsets, p, r, g);
+  const int64_t kk = offsets.numel() - 1;
+  auto out = torch::zeros({kk, 13}, r.options());
+  const int64_t* o = offsets.data_ptr<int64_t>();
+  const double* rr = r.data_ptr<double>();
+  const double* gg = g.data_ptr<double>();
+  double* res = out.data_ptr<double>();
+  for (int64_t k = 0; k < kk; ++k) {
+    double* s = res + 13 * k;
+    for (int64_t q = o[k]; q < o[k + 1]; ++q) {
+      const double g2 = gg[q] * gg[q];
+      const double* rq = rr + 3 * q;
+      s[0] += g2;
+      for (int a = 0; a < 3; ++a) {
+        s[1 + a] += g2 * rq[a];
+        const double ga = g2 * rq[a];
+        for (int b = 0; b < 3; ++b) s[4 + 3 * a + b] += ga * rq[b];
+      }
+    }
+  }
+  return out;
+}
+
+// dv (N, 3) of the multipliers y (K, 6): dv_p = sum_k g_kp (lambda_k + cross(r_kp, mu_k)),
+// summed in pair order (correction.spread)
+Tensor spread(Tensor offsets, Tensor p, Tensor r, Tensor g, Tensor y, int64_t n) {
+  check_pairs(offsets, p, r, g);
+  TORCH_CHECK(y.dtype() == torch::kFloat64 && y.is_contiguous() && y.dim() == 2 &&
+                  y.size(1) == 6 && y.size(0) == offsets.numel() - 1,
+              "y: contiguous float64 (K, 6)");
+  check_index(p, n);
+  auto dv = torch::zeros({n, 3}, r.options());
+  const int64_t kk = offsets.numel() - 1;
+  const int64_t* o = offsets.data_ptr<int64_t>();
+  const int64_t* pp = p.data_ptr<int64_t>();
+  const double* rr = r.data_ptr<double>();
+  const double* gg = g.data_ptr<double>();
+  const double* yy = y.data_ptr<double>();
+  double* d = dv.data_ptr<double>();
+  for (int64_t k = 0; k < kk; ++k) {
+    const double* lam = yy + 6 * k;
+    const double* mu = lam + 3;
+    for (int64_t q = o[k]; q < o[k + 1]; ++q) {
+      double c[3];
+      cross(rr + 3 * q, mu, c);
+      double* dp = d + 3 * pp[q];
+      for (int a = 0; a < 3; ++a) dp[a] += gg[q] * (lam[a] + c[a]);
+    }
+  }
+  return dv;
+}
+
+}  // namespace
+
+PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
+  m.def("sample_sums", &sample_sums);
+  m.def("block_sums", &block_sums);
+  m.def("spread", &spread);
+}
