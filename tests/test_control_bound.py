@@ -120,3 +120,37 @@ def test_a_preview_without_velocities_gives_the_noise_but_not_the_oracle(tiny_de
                  "--out", str(tmp_path / "o.json")]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "has no vx, vy, vz" in err[0] and "run.mcap" in err[0]
+
+
+def test_the_jittered_preview_moves_the_lattice_by_at_most_the_jitter(tiny_demo, tmp_path,
+                                                                      capsys):
+    """--jitter: the preview run again with every emitter's lattice offset by at most jitter
+    spacings (the splash's pool and drop), its first frame within that of the demo's preview
+    and not equal to it; the uncontrolled run's distance over the jittered preview's."""
+    from sphgraph.runtime.compare import read_frames
+    from sphgraph.runtime.replay import open_log
+    assert main(["bench", "control-bound", str(tiny_demo), "--h", "none", "--rate", "2",
+                 "--jitter", "0.001", "--out", str(tmp_path / "j.json")]) == 0
+    assert "preview jitter 0.001" in capsys.readouterr().out
+    report = json.loads((tmp_path / "j.json").read_text())
+    jittered = tiny_demo / "bound" / "lr_jitter" / "run.mcap"
+    params = {n["id"]: n["params"] for n in open_log(jittered).graph["nodes"]}
+    assert params["pool"]["jitter"] == params["drop"]["jitter"] == 0.001
+    x0 = next(read_frames(tiny_demo / "lr" / "run.mcap")).x
+    x1 = next(read_frames(jittered)).x
+    spacing = 0.01                               # the splash's low level
+    moved = np.abs(np.asarray(x1, np.float64) - np.asarray(x0, np.float64))
+    assert 0 < moved.max() <= 0.001 * spacing * (1 + 1e-3) + 1e-7
+    d = report["preview_jitter_distance"]
+    assert d > 0 and report["preview_jitter"] == 0.001
+    assert report["uncontrolled_over_jitter"] == pytest.approx(report["runs"]["hr"]["distance"] / d)
+    # without --jitter, no jittered run is reported
+    assert main(["bench", "control-bound", str(tiny_demo), "--h", "none", "--rate", "2",
+                 "--out", str(tmp_path / "n.json")]) == 0
+    assert "preview_jitter_distance" not in json.loads((tmp_path / "n.json").read_text())
+    capsys.readouterr()
+    for bad in ("0.7", "-1"):
+        assert main(["bench", "control-bound", str(tiny_demo), "--h", "none", "--jitter",
+                     bad]) == 2
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and "--jitter" in err and "Traceback" not in err

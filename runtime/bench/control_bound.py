@@ -26,6 +26,13 @@ HR's; the sweep over h shows how much that matters.)
 land (on the denser frame times); its distance from the demo's preview is how far two runs of
 the *same* preview drift apart, the scene's sensitivity to the step sequence.
 
+**Jittered preview** (``jitter`` > 0).  The preview run again at the demo's own frame rate with
+every emitter's lattice offset by at most ``jitter`` spacings per coordinate (the emitters'
+``jitter``, seeded by the run's seed): at 1e-5 a few float32 ulps of the positions, what a run
+on another device or with another summation order starts from. Its distance from the demo's
+preview is the scene's sensitivity to rounding, the smallest re-run noise a deterministic
+engine has; the uncontrolled run's distance over it is reported beside the re-run's.
+
 The report (printed as a table; JSON with ``--out OUT.json``) holds, with the machine and the
 date: the demo's HR runs (their distance measured again, their wall time from
 ``DEMO_DIR/compare.json``), the oracle's distance for each ``h`` (in preview
@@ -48,6 +55,7 @@ DEFAULT_H = (0.75, 1.0, 1.3, 2.0)   # oracle kernel radii, in preview spacings
 DEFAULT_RATE = 33             # dense frames per demo frame (30 fps -> 990 fps)
 DIVERGES = 3.0                # a scene diverges with resolution when its uncontrolled HR run is
                               # this many times further from the preview than the re-run is
+EMITTERS = ("emit.fluid_box", "emit.sphere", "emit.mesh")   # the node types with a lattice jitter
 
 
 def preview_velocity(xs: torch.Tensor, vs: torch.Tensor, x: torch.Tensor, h: float,
@@ -103,9 +111,35 @@ def _dense_preview(lr_mcap: Path, out: Path, fps: float, until: float, log) -> P
     return out / "run.mcap"
 
 
+def _jittered_preview(lr_mcap: Path, out: Path, jitter: float, until: float, log) -> Path:
+    """The preview's stored graph run again with every emitter's ``jitter`` raised by
+    ``jitter`` (capped at 0.5, the emitters' own bound)."""
+    from sphgraph.runtime.replay import open_log
+    from sphgraph.runtime.session import prepare_from_mcap, run_graph
+    nodes = (open_log(lr_mcap).graph or {}).get("nodes", [])
+    own = {n["id"]: float((n.get("params") or {}).get("jitter", 0.0)) for n in nodes
+           if n.get("type") in EMITTERS}
+    if not own:
+        raise CommandError(f"{lr_mcap}: the preview's graph has no emitter to jitter "
+                           f"({', '.join(EMITTERS)})")
+    # on top of an emitter's own jitter: its offsets (drawn from the same seeded stream) grow
+    # by the factor (j + jitter) / j, a change of at most ``jitter`` spacings too
+    sets = [f"{i}.jitter={min(j + jitter, 0.5)!r}" for i, j in own.items()]
+    prep = prepare_from_mcap(lr_mcap, sets)
+    log(f"re-running the preview with its lattice jittered by {jitter:g} spacings more "
+        f"({', '.join(own)}) -> {out}/run.mcap")
+    t0 = time.perf_counter()
+    res = run_graph(prep.graph, out=out, until=until, progress=False, prepared=prep)
+    log(f"      {res.steps} steps, {time.perf_counter() - t0:.1f} s")
+    return out / "run.mcap"
+
+
 def control_bound(demo: str | Path, h: Sequence[float] = DEFAULT_H, rate: int = DEFAULT_RATE,
-                  work: str | Path | None = None, log=print) -> dict:
+                  work: str | Path | None = None, log=print, jitter: float = 0.0) -> dict:
     """The report described in the module docstring, for the demo output ``demo``."""
+    if not 0.0 <= jitter <= 0.5:
+        raise CommandError(f"--jitter {jitter:g}: expected a fraction of the spacing in "
+                           "[0, 0.5] (0: no jittered re-run)")
     from sphgraph.runtime.bench.common import machine
     from sphgraph.runtime.compare import compare_runs, open_reference, read_frames, run_spacing, tank_box
     from sphgraph.runtime.replay import open_log
@@ -170,6 +204,14 @@ def control_bound(demo: str | Path, h: Sequence[float] = DEFAULT_H, rate: int = 
     none = runs.get("hr", {}).get("distance")
     for r in (*oracle.values(), *runs.values()):
         r["closer_than_uncontrolled"] = (none / r["distance"]) if none and r["distance"] else None
+    jittered = {}
+    if jitter > 0:
+        path = _jittered_preview(lr_mcap, work / "lr_jitter", jitter, until, log)
+        j = compare_runs(lr_mcap, {"jittered": path}, self_check=False)["runs"]["jittered"]
+        jittered = {"preview_jitter": jitter, "preview_jitter_distance": j["distance"],
+                    "uncontrolled_over_jitter": (none / j["distance"]
+                                                 if none and j["distance"] else None),
+                    "preview_jitter_series": j["distance_series"]}
     return {
         "demo": str(demo), "scene": report_in.get("scene"), "lr": report_in.get("lr"),
         "hr": report_in.get("hr"), "until": until, "dense_fps": fps,
@@ -180,12 +222,16 @@ def control_bound(demo: str | Path, h: Sequence[float] = DEFAULT_H, rate: int = 
                                     if none and again["demo preview"]["distance"] else None),
         "preview_rerun_series": again["demo preview"]["distance_series"],
         "uncontrolled_vs_rerun_distance": again["HR no control"]["distance"],
+        **jittered,
         "definitions": {
             "oracle": "HR's first frame carried by the re-run preview's Shepard-poly6 velocity "
                       "field (radius h), RK2 per dense frame, no HR dynamics; distance to that "
                       "preview (sphgraph compare's definition)",
             "preview_rerun_distance": "the preview re-run with denser frames (only where a few "
                                       "steps land differs) against the demo's preview",
+            "preview_jitter_distance": "the preview re-run with every emitter's lattice "
+                                       "jittered by preview_jitter spacings, against the demo's "
+                                       "preview (its sensitivity to rounding)",
         },
     }
 
@@ -205,6 +251,14 @@ def format_table(report: dict) -> str:
         lines.append(f"uncontrolled HR / preview re-run: {ratio:.1f}x ("
                      f"{'diverges with resolution' if ratio >= DIVERGES else 'does not diverge'}"
                      f": >= {DIVERGES:g}x)")
+    if report.get("preview_jitter_distance") is not None:
+        lines.append(row(f"preview jitter {report['preview_jitter']:g}",
+                         {"distance": report["preview_jitter_distance"]}))
+        jr = report.get("uncontrolled_over_jitter")
+        if jr is not None:
+            lines.append(f"uncontrolled HR / jittered preview: {jr:.1f}x ("
+                         f"{'diverges with resolution' if jr >= DIVERGES else 'does not diverge'}"
+                         f": >= {DIVERGES:g}x)")
     return "\n".join(lines)
 
 
@@ -217,6 +271,10 @@ def add_parser(sub) -> None:
                         "(default %(default)s; none: only the re-run noise)")
     p.add_argument("--rate", type=int, default=DEFAULT_RATE,
                    help="dense frames per demo frame (default %(default)s)")
+    p.add_argument("--jitter", type=float, default=0.0,
+                   help="also re-run the preview with its emitters' lattice jittered by this "
+                        "fraction of the spacing (1e-5: a few float32 ulps, its sensitivity "
+                        "to rounding; default 0: not run)")
     p.add_argument("--threads", type=int, help="torch CPU threads (default: torch's choice)")
     p.add_argument("--out", help="also write the report to this JSON file")
     p.set_defaults(func=cmd_control_bound)
@@ -229,7 +287,7 @@ def cmd_control_bound(args) -> int:
     for v in h:
         positive(v, "--h")
     positive(args.rate, "--rate", integer=True)
-    report = control_bound(args.demo, h=h, rate=args.rate)
+    report = control_bound(args.demo, h=h, rate=args.rate, jitter=args.jitter)
     print(format_table(report))
     if args.out:
         print(f"wrote {write_json(args.out, report)}")
