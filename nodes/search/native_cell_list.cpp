@@ -45,6 +45,7 @@
 #include <array>
 #include <cmath>
 #include <cstdint>
+#include <cstring>
 #include <exception>
 #include <limits>
 #include <memory>
@@ -56,6 +57,12 @@ namespace {
 constexpr int K = 1;               // columns r'/K wide: a query scans (2K + 1)^2 columns
 constexpr int64_t BLOCK = 256;     // queries per unit of parallel work
 constexpr int LANES = 8;           // candidates tested at once (a fixed-length, vectorised loop)
+
+// LANES values of scalar_t as one vector (GCC / Clang vector extensions: the arithmetic is lane
+// by lane, IEEE like the scalar code, and -ffp-contract=off keeps it free of fused
+// multiply-adds); x - Vec{} broadcasts a scalar x
+template <typename scalar_t>
+using Vec __attribute__((vector_size(LANES * sizeof(scalar_t)))) = scalar_t;
 constexpr size_t RANK_SORT_MAX = 64;  // longer lists of hits: std::sort
 constexpr double SLACK = 1.0 / 64; // cells added to each end of a major-axis range
 constexpr int Q = 32;              // gaps to a column are tabulated in steps of 1/Q column
@@ -420,6 +427,7 @@ std::tuple<at::Tensor, at::Tensor, int64_t> search(const at::Tensor& query_t,
   std::vector<std::vector<index_t>> scratch(std::max(1, omp_get_max_threads()));
   std::vector<index_t> counts(nrun);
   const scalar_t r2 = static_cast<scalar_t>(r * r);   // as torch compares a tensor with a scalar
+  const Vec<scalar_t> vr2 = r2 - Vec<scalar_t>{};
   const int mj = g.mj, ay = g.ay, az = g.az;
   // half-widths (major-axis cells) of the range to scan in a column at gap (a, b) (minor
   // axes, in 1/Q columns, rounded down: conservative), -1 out of reach; no sqrt per column
@@ -440,6 +448,8 @@ std::tuple<at::Tensor, at::Tensor, int64_t> search(const at::Tensor& query_t,
       const int64_t qi = qorder[p];
       const scalar_t* qp = q + 3 * qi;
       const scalar_t qx = qp[0], qy = qp[1], qz = qp[2];
+      const Vec<scalar_t> vqx = qx - Vec<scalar_t>{}, vqy = qy - Vec<scalar_t>{},
+                          vqz = qz - Vec<scalar_t>{};
       const index_t own = self_search ? static_cast<index_t>(p) : static_cast<index_t>(-1);
       const size_t first_hit = used;
       const double ux = g.coord(static_cast<double>(qp[mj]), mj);
@@ -474,17 +484,19 @@ std::tuple<at::Tensor, at::Tensor, int64_t> search(const at::Tensor& query_t,
           // no data-dependent branch for the ~3-12 candidates of a typical column
           for (index_t c0 = s0; c0 < s1; c0 += LANES) {
             if (used + LANES > out.size()) out.resize(2 * out.size());
-            int keep[LANES];
-            for (int k = 0; k < LANES; ++k) {
-              const index_t c = c0 + k;
-              const scalar_t dx = qx - sx[c], dy_ = qy - sy[c], dz_ = qz - sz[c];
-              const scalar_t d2 = (dx * dx + dy_ * dy_) + dz_ * dz_;
-              keep[k] = (d2 < r2) & (c < s1) & (c != own);
-            }
+            // the distance test on LANES candidates as vector operations (each lane the
+            // scalar arithmetic, in the same order), then the tail and the query itself masked
+            Vec<scalar_t> cx, cy, cz;
+            std::memcpy(&cx, &sx[c0], sizeof cx);
+            std::memcpy(&cy, &sy[c0], sizeof cy);
+            std::memcpy(&cz, &sz[c0], sizeof cz);
+            const Vec<scalar_t> dx = vqx - cx, dy_ = vqy - cy, dz_ = vqz - cz;
+            const auto near = ((dx * dx + dy_ * dy_) + dz_ * dz_) < vr2;
+            const index_t valid = s1 - c0;
             index_t* dst = out.data();
             for (int k = 0; k < LANES; ++k) {
               dst[used] = sj[c0 + k];
-              used += keep[k];
+              used += (near[k] != 0) & (k < valid) & (c0 + k != own);
             }
           }
         }
