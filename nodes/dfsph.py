@@ -71,12 +71,12 @@ import torch
 from pydantic import Field
 
 from sphgraph.graph import Node
-from sphgraph.nodes import triton_pairs
+from sphgraph.nodes import native_pairs, triton_pairs
 from sphgraph.nodes.forces import pressure_acceleration, pressure_scales
-from sphgraph.nodes.kernels import poly6_grad_scale, spiky_grad_scale, \
+from sphgraph.nodes.kernels import poly6_coefficient, poly6_grad_scale, spiky_grad_scale, \
     spiky_gradient_normalisation
 from sphgraph.nodes.pairs import PairBody, PairScale, axis_rows, blocked_sum, gather, \
-    pair_scale
+    native_on, pair_scale
 from sphgraph.nodes.pcisph import prototype_gradient_sums
 from sphgraph.nodes.solvers import SOLVER_INPUTS, SOLVER_OUTPUTS, IterativeSolverParams, \
     SolverStats, compression_errors, total
@@ -116,13 +116,6 @@ def prototype_denominator(spacing: float, support: float, mass: float) -> float:
     return mass * mass * (sum_dot + dot_sum)
 
 
-def _axes(t: torch.Tensor) -> list[torch.Tensor]:
-    """The three coordinate rows of (K, 3) offsets or vectors (the neighbour search stores pair
-    offsets axis by axis, nodes/pairs.py: then these are contiguous)."""
-    tt = t.t()
-    return [tt[0], tt[1], tt[2]]
-
-
 def _continuity_body(dxt, c, i, j, vt):
     """c_ij (v_i - v_j) . dx_ij, c_ij = m gradW_ij / dx_ij (poly6)."""
     return c * ((vt[0].index_select(0, i) - vt[0].index_select(0, j)) * dxt[0]
@@ -151,6 +144,18 @@ POLY6_GRAD = PairScale(poly6_grad_scale, native="poly6_grad")
 SPIKY_GRAD = PairScale(spiky_grad_scale, native="spiky_grad")
 
 
+def fused_kernels(p: Particles):
+    """The native pair kernels for the fused iterations (``PairGradients.residual``,
+    ``.update``), or None where the composition of tensor operations runs: off the CPU, with
+    the native kernels off (``SPHGRAPH_NATIVE=0``, ``SPHGRAPH_COMPILE``), with the Triton
+    kernels opted in, for a dtype the kernels do not take, or without a build."""
+    x = p.x
+    if x.device.type != "cpu" or not native_on() or triton_pairs.enabled(x.device) \
+            or x.dtype not in (torch.float32, torch.float64):
+        return None
+    return native_pairs.extension()
+
+
 class PairGradients:
     """The per-pair factors of one step, shared by alpha and every continuity evaluation:
     m gradW_ij = cp_ij dx_ij (poly6) and psi_b gradW_ib = cb_ib dx_ib, the offsets by axis;
@@ -158,15 +163,63 @@ class PairGradients:
 
     def __init__(self, p: Particles, nb: Neighbours, boundary: Boundary | None):
         h = p.support
-        self.p, self.nb = p, nb
+        self.p, self.nb, self.boundary = p, nb, boundary
         self.scales = pressure_scales(p, nb, boundary)
-        self.dx = _axes(nb.dx)
+        self.dx = nb.dx.t()               # (3, P): the search stores offsets axis by axis
         self.cp = pair_scale(POLY6_GRAD, nb.r, h, p.mass)
         self.walls = boundary is not None and nb.bi.numel() > 0
         if self.walls:
             self.psi = gather(boundary.psi, nb.bj)
-            self.bdx = _axes(nb.bdx)
+            self.bdx = nb.bdx.t()
             self.cb = self.psi * pair_scale(POLY6_GRAD, nb.br, h)
+        self.fused = fused_kernels(p)
+        self._accel = self._accel_rows = None
+
+    def residual(self, v: torch.Tensor, rho: torch.Tensor, dt: float,
+                 density: bool) -> torch.Tensor:
+        """The solvers' residual at velocities v: rho + dt Drho/Dt - rho0 (``density``), else
+        dt Drho/Dt. On the CPU one native call (``native_pairs.cpp``, ``dfsph_residual``: the
+        same operations in the same order as this composition, bit for bit)."""
+        if self.fused is None:
+            rate = dt * self.density_rate(v)
+            return rho + rate - self.p.rest_density if density else rate
+        nb = self.nb
+        woff, bdx, cb = self._wall_args()[:3]
+        return self.fused.dfsph_residual(nb.rows.offsets, self.dx, self.cp, nb.j, woff, bdx, cb,
+                                         axis_rows(v), rho, dt, self.p.rest_density, density)
+
+    def update(self, kappa: torch.Tensor, gain: torch.Tensor, r: torch.Tensor,
+               rho: torch.Tensor, accel: torch.Tensor, v_base: torch.Tensor, dt: float):
+        """One Jacobi update: kappa' = max(kappa + gain r, 0) and the velocities
+        v_base + dt a_p(kappa' rho), Adami's wall pressure extrapolated with ``accel``; returns
+        (v, kappa'). On the CPU one native call (``native_pairs.cpp``, ``dfsph_update``: bit
+        for bit this composition)."""
+        p, nb = self.p, self.nb
+        if self.fused is None:
+            kappa = (kappa + gain * r).clamp_min(0.0)
+            a = pressure_acceleration(p, nb, self.boundary, rho, kappa * rho, accel=accel,
+                                      scales=self.scales)
+            return v_base + dt * a, kappa
+        h, rho0 = p.support, p.rest_density
+        k = spiky_gradient_normalisation(p.spacing, h)      # as in pressure_acceleration
+        if accel is not self._accel:                         # the same rows every iteration
+            self._accel, self._accel_rows = accel, axis_rows(accel)
+        woff, bdx, cb, bs, br, bi, bj, psi = self._wall_args()
+        v, kappa = self.fused.dfsph_update(
+            nb.rows.offsets, self.dx, self.scales[0], nb.j, woff, bdx, bs, br, bi, bj, psi,
+            kappa, gain, r, rho, self._accel_rows, v_base, k, -p.mass, k / (rho0 * rho0),
+            h * h, poly6_coefficient(h), dt)
+        return v, kappa
+
+    def _wall_args(self):
+        """(wall row offsets, offsets by axis, continuity factors, spiky scales, distances,
+        fluid and wall indices, psi per sample) of the wall pairs; empty without them."""
+        nb = self.nb
+        if not self.walls:
+            e, ei = nb.r[:0], nb.j[:0]
+            return ei, self.dx[:, :0], e, e, e, ei, ei, e
+        return (nb.wall_rows.offsets, self.bdx, self.cb, self.scales[1], nb.br, nb.bi, nb.bj,
+                self.boundary.psi)
 
     def density_rate(self, v: torch.Tensor) -> torch.Tensor:
         """Drho_i/Dt = sum_j m (v_i - v_j) . gradW_ij + sum_b psi_b v_i . gradW_ib."""
@@ -248,15 +301,13 @@ def solve_divergence(p: Particles, nb: Neighbours, boundary: Boundary | None, rh
     kappa_v = torch.zeros_like(rho)
     v, k, best = p.v, 0, Best()
     while True:
-        r = dt * grads.density_rate(v)
+        r = grads.residual(v, rho, dt, density=False)
         err = compression_errors(r, rho0)
         if best.read(err, v):
             return best.state[0], k, best.first, best.err
         if err[0] < eta_v or k >= max_iterations:
             return v, k, best.first, err
-        kappa_v = (kappa_v + gain * r).clamp_min(0.0)
-        v = p.v + dt * pressure_acceleration(p, nb, boundary, rho, kappa_v * rho, accel=no_head,
-                                             scales=grads.scales)
+        v, kappa_v = grads.update(kappa_v, gain, r, rho, no_head, p.v, dt)
         k += 1
 
 
@@ -274,16 +325,14 @@ def solve_density(p: Particles, nb: Neighbours, boundary: Boundary | None, rho: 
     kappa = torch.zeros_like(rho)
     v, k, best = v_base, 0, Best()
     while True:
-        r = rho + dt * grads.density_rate(v) - rho0
+        r = grads.residual(v, rho, dt, density=True)
         if k >= min(min_iterations, max_iterations):   # read (a host sync) where it can stop
             err = compression_errors(r, rho0)
             if best.read(err, v, kappa):
                 return *best.state, k, best.err
             if k >= max_iterations or err[0] < eta:
                 return v, kappa, k, err
-        kappa = (kappa + gain * r).clamp_min(0.0)
-        v = v_base + dt * pressure_acceleration(p, nb, boundary, rho, kappa * rho, accel=a_np,
-                                                scales=grads.scales)
+        v, kappa = grads.update(kappa, gain, r, rho, a_np, v_base, dt)
         k += 1
 
 

@@ -13,6 +13,9 @@
 // Scalar constants come as doubles (what Python computed) and are rounded once to the
 // tensor's dtype, as torch does with a Python scalar. An empty `self_index` tensor means "the
 // pair's receiving particle is the row" (the body's index tensor is the sorted index itself).
+// At the end, DFSPH's Jacobi iteration fused (the residual; the kappa update with the pressure
+// acceleration and Adami's wall pressure), one call each in place of some thirty tensor
+// operations.
 
 #include <torch/extension.h>
 #include <ATen/Parallel.h>
@@ -466,6 +469,128 @@ std::vector<Tensor> geometry(Tensor xa, Tensor a, Tensor xb, Tensor b) {
   return {dxt, r};
 }
 
+// One relaxed Jacobi iteration of DFSPH (nodes/dfsph.py, Bender & Koschier 2017, Algs. 2-3) in
+// two calls, each the arithmetic of the torch composition it replaces, operation by operation
+// and in its order (so bit for bit its result): the rows are the fluid particles (the pairs
+// sorted by receiving particle), `woff` empty when there are no wall pairs.
+//
+// dfsph_residual: the continuity equation's density rate d = sum_j c_ij (v_i - v_j) . dx_ij
+// (+ sum_b c_ib v_i . dx_ib), then r = (rho + d dt) - rho0 (`density`) or d dt.
+Tensor dfsph_residual(Tensor off, Tensor dxt, Tensor c, Tensor j, Tensor woff, Tensor bdxt,
+                      Tensor cb, Tensor vt, Tensor rho, double dt_, double rho0_, bool density) {
+  const bool walls = woff.numel() > 0;
+  Tensor d = continuity(off, dxt, c, j.slice(0, 0, 0), j, vt, false);
+  if (walls) d = d + continuity(woff, bdxt, cb, j.slice(0, 0, 0), j.slice(0, 0, 0), vt, true);
+  return AT_DISPATCH_FLOATING_TYPES(c.scalar_type(), "dfsph_residual", [&] {
+    using T = scalar_t;
+    const T dt = dt_, rho0 = rho0_;
+    Tensor out = torch::empty_like(d);
+    const int64_t n = d.numel();
+    TORCH_CHECK(rho.numel() == n, "dfsph_residual: rho and the rows differ in length");
+    const T* dd = d.data_ptr<T>();
+    Vec<T> RHO(rho);
+    T* o = out.data_ptr<T>();
+    at::parallel_for(0, n, 4096, [&](int64_t k0, int64_t k1) {
+      for (int64_t k = k0; k < k1; ++k) {
+        const T rate = dd[k] * dt;
+        o[k] = density ? (RHO[k] + rate) - rho0 : rate;
+      }
+    });
+    return out;
+  });
+}
+
+// dfsph_update: kappa' = max(kappa + gain r, 0), p = kappa' rho, dpi = p k / (rho rho); the
+// pressure acceleration a = -m sum_j (dpi_i + dpi_j) s_ij dx_ij (s: the step's spiky scales)
+// plus, with walls, Adami's wall pressure p_b extrapolated with the acceleration rows `at`
+// (accumulated over the wall pairs in pair order, as index_add_ does) and the wall term
+// -sum_b psi_b (dpi_i + p_b inv) s_ib dx_ib; then v = v_base + a dt. Returns (v, kappa').
+std::vector<Tensor> dfsph_update(Tensor off, Tensor dxt, Tensor s, Tensor j, Tensor woff,
+                                 Tensor bdxt, Tensor bs, Tensor br, Tensor bi, Tensor bj,
+                                 Tensor psi, Tensor kappa, Tensor gain, Tensor r, Tensor rho,
+                                 Tensor at, Tensor v_base, double k_, double c_, double inv_,
+                                 double hh_, double cw_, double dt_) {
+  const bool walls = woff.numel() > 0;
+  const int64_t n = kappa.numel();
+  TORCH_CHECK(off.numel() == n + 1 && gain.numel() == n && r.numel() == n && rho.numel() == n &&
+                  v_base.dim() == 2 && v_base.size(0) == n && v_base.size(1) == 3,
+              "dfsph_update: per-particle lengths differ");
+  Tensor kap = torch::empty_like(kappa), dpi = torch::empty_like(kappa);
+  Tensor v = torch::empty({n, 3}, v_base.options());
+  AT_DISPATCH_FLOATING_TYPES(kappa.scalar_type(), "dfsph_update", [&] {
+    using T = scalar_t;
+    const T kn = k_, c = c_, inv = inv_, hh = hh_, cw = cw_, dt = dt_;
+    Vec<T> KA(kappa), G(gain), RR(r), RHO(rho), S(s);
+    T* ko = kap.data_ptr<T>();
+    T* po = dpi.data_ptr<T>();
+    at::parallel_for(0, n, 4096, [&](int64_t k0, int64_t k1) {
+      for (int64_t k = k0; k < k1; ++k) {
+        const T kk = clamp_min(KA[k] + G[k] * RR[k], T(0));
+        ko[k] = kk;
+        po[k] = kk * RHO[k] * kn / (RHO[k] * RHO[k]);
+      }
+    });
+    // Adami's wall pressure p_b from the new pressures (p = kappa' rho)
+    std::vector<T> pb;
+    Axes<T> D(dxt);
+    Idx J(j, n, n);
+    TORCH_CHECK(off.is_contiguous() && (!walls || woff.is_contiguous()),
+                "dfsph_update: contiguous offsets");
+    const int64_t* o = off.data_ptr<int64_t>();
+    const T* DP = po;
+    Axes<T> BD(walls ? bdxt : dxt);
+    Vec<T> BS(walls ? bs : s), PSI(walls ? psi : s);
+    Idx BJ(walls ? bj : j, walls ? psi.numel() : n, n);
+    const int64_t* wo = walls ? woff.data_ptr<int64_t>() : nullptr;
+    if (walls) {
+      TORCH_CHECK(woff.numel() == n + 1, "dfsph_update: wall offsets and rows differ");
+      const int64_t m = psi.numel();
+      Axes<T> A(at);
+      TORCH_CHECK(at.size(1) == n, "dfsph_update: acceleration rows and particles differ");
+      Vec<T> BR(br);
+      Idx BI(bi, n);
+      std::vector<T> num(m, T(0)), den(m, T(0));
+      const int64_t np = br.numel();
+      for (int64_t p = 0; p < np; ++p) {
+        const int64_t f = BI.at(0, p), b = BJ.at(0, p);
+        const T d = clamp_min(hh - BR[p] * BR[p], T(0));
+        const T w = d * d * d * cw;
+        const T head = (A.a0[f] * BD.a0[p] + A.a1[f] * BD.a1[p] + A.a2[f] * BD.a2[p]) * RHO[f];
+        num[b] = num[b] + (ko[f] * RHO[f] - head) * w;
+        den[b] = den[b] + w;
+      }
+      pb.resize(m);
+      for (int64_t b = 0; b < m; ++b)
+        pb[b] = clamp_min(num[b] / clamp_min(den[b], T(1e-30)), T(0));
+    }
+    const Tensor vbc = v_base.contiguous();
+    const T* vb = vbc.data_ptr<T>();
+    T* vo = v.data_ptr<T>();
+    at::parallel_for(0, n, GRAIN, [&](int64_t k0, int64_t k1) {
+      for (int64_t k = k0; k < k1; ++k) {
+        T a[3] = {T(0), T(0), T(0)};
+        for (int64_t p = o[k]; p < o[k + 1]; ++p) {
+          const T coef = (DP[k] + DP[J.d[p]]) * S[p] * c;
+          a[0] = a[0] + D.a0[p] * coef; a[1] = a[1] + D.a1[p] * coef;
+          a[2] = a[2] + D.a2[p] * coef;
+        }
+        if (walls) {
+          T w[3] = {T(0), T(0), T(0)};
+          for (int64_t p = wo[k]; p < wo[k + 1]; ++p) {
+            const int64_t b = BJ.d[p];
+            const T coef = -((DP[k] + pb[b] * inv) * PSI[b] * BS[p]);
+            w[0] = w[0] + BD.a0[p] * coef; w[1] = w[1] + BD.a1[p] * coef;
+            w[2] = w[2] + BD.a2[p] * coef;
+          }
+          for (int q = 0; q < 3; ++q) a[q] = a[q] + w[q];
+        }
+        for (int q = 0; q < 3; ++q) vo[3 * k + q] = vb[3 * k + q] + a[q] * dt;
+      }
+    });
+  });
+  return {v, kap};
+}
+
 }  // namespace
 
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
@@ -483,4 +608,6 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("pair_scale", &pair_scale);
   m.def("row_offsets", &row_offsets);
   m.def("geometry", &geometry);
+  m.def("dfsph_residual", &dfsph_residual);
+  m.def("dfsph_update", &dfsph_update);
 }

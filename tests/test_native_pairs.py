@@ -7,7 +7,9 @@
   of the search, within 2 ulp of torch's (its addcmul fuses multiply-adds, its AVX-512 sqrt is
   not correctly rounded);
 * a small dam break, 300 steps, SPHGRAPH_NATIVE=1 against 0: the same particles to float32
-  tolerance; DFSPH's alpha and both of its solves on it: bit for bit;
+  tolerance; DFSPH's alpha and both of its solves on it: bit for bit; DFSPH's fused iteration
+  (residual, update) against the tensor operations it replaces, with and without walls,
+  float32 and float64: bit for bit;
 * SPHGRAPH_NATIVE=0 never calls the native code; a failed build warns once, in one line, and
   the torch path runs.
 """
@@ -311,6 +313,68 @@ def dfsph_solves(p, b, nb):
     return grads.density_rate(p.v), v, kappa, (kv, k, err)
 
 
+def spy_fused(monkeypatch):
+    """The names of the fused DFSPH kernels called from now on (nodes.dfsph.fused_kernels)."""
+    calls = []
+    real = dfsph.fused_kernels
+
+    class Spy:
+        def __init__(self, ext):
+            self.ext = ext
+
+        def __getattr__(self, name):
+            calls.append(name)
+            return getattr(self.ext, name)
+    monkeypatch.setattr(dfsph, "fused_kernels", lambda p: None if real(p) is None
+                        else Spy(real(p)))
+    return calls
+
+
+def as_dtype(p, nb, b, dtype):
+    """The particles, their neighbours and walls with every float tensor in ``dtype``."""
+    from dataclasses import replace
+    p = replace(p, x=p.x.to(dtype), v=p.v.to(dtype))
+    dxt, bdxt = nb.dx.t().to(dtype).contiguous(), nb.bdx.t().to(dtype).contiguous()
+    nb = replace(nb, dx=dxt.t(), r=nb.r.to(dtype), bdx=bdxt.t(), br=nb.br.to(dtype))
+    if b is not None:
+        b = replace(b, x=b.x.to(dtype), psi=b.psi.to(dtype))
+    return p, nb, b
+
+
+@pytest.mark.parametrize("dtype", DTYPES)
+@pytest.mark.parametrize("walls", [True, False])
+def test_fused_dfsph_iteration_is_its_composition_bit_for_bit(ext, scene, monkeypatch, dtype,
+                                                              walls):
+    """PairGradients.residual and .update (one native call each) against the tensor
+    operations they fuse, on the jittered dam break with and without its tank's walls, both
+    residuals (density and divergence) and both wall-pressure heads (gravity, none)."""
+    p, b = scene
+    nb = search(0.1).run(ctx(), p, b if walls else None)["neighbours"]
+    p, nb, b = as_dtype(p, nb, b if walls else None, dtype)
+    g = torch.Generator().manual_seed(3)
+    rho = density.summation_density(p, nb, b)
+    v = p.v + 0.3 * torch.randn(p.n, 3, generator=g, dtype=dtype)
+    kappa = torch.rand(p.n, generator=g, dtype=dtype) * 50.0
+    grads = dfsph.PairGradients(p, nb, b)
+    assert grads.fused is not None and grads.walls == walls
+    gain = 0.5 * grads.alpha(rho) / (2e-3 * 2e-3)
+    gravity = torch.tensor([0.0, -9.81, 0.0], dtype=dtype).expand(p.n, 3).contiguous()
+    out = {}
+    for fused in (True, False):
+        if not fused:
+            grads.fused = None
+        for density_mode in (True, False):
+            r = grads.residual(v, rho, 2e-3, density_mode)
+            for name, accel in (("gravity", gravity), ("none", torch.zeros_like(gravity))):
+                vn, kn = grads.update(kappa, gain, r, rho, accel, v, 2e-3)
+                out[fused, density_mode, name] = (r, vn, kn)
+    for key in [k for k in out if k[0]]:
+        got, want = out[key], out[(False,) + key[1:]]
+        assert all(torch.equal(a, w) for a, w in zip(got, want)), key
+    r, vn, kn = out[True, True, "gravity"]
+    assert float((vn - v).abs().max()) > 0 and bool((kn > 0).any()) and bool((kn == 0).any())
+
+
 def test_dfsph_native_matches_torch_on_the_dam_break(ext, scene, monkeypatch):  # noqa: F811
     p, b = scene
     monkeypatch.setenv("SPHGRAPH_NATIVE", "0")
@@ -320,8 +384,10 @@ def test_dfsph_native_matches_torch_on_the_dam_break(ext, scene, monkeypatch):  
     kernels = []
     real = native.row_sums
     monkeypatch.setattr(native, "row_sums", lambda *a: kernels.append(a[3]) or real(*a))
+    fused = spy_fused(monkeypatch)
     got = dfsph_solves(p, b, nb)
-    assert {"alpha_sums", "continuity", "continuity_wall", "pressure_wall_adami"} <= set(kernels)
+    assert {"alpha_sums", "continuity", "continuity_wall"} <= set(kernels)
+    assert {"dfsph_residual", "dfsph_update"} <= set(fused)    # the iterations, fused
     assert want[0].abs().max() > 0 and want[3][0] + want[3][1] > 2   # it iterated
     for w, g in zip(want[:3], got[:3]):
         assert torch.equal(g, w)                   # the same arithmetic: bit for bit
