@@ -343,7 +343,7 @@ def as_dtype(p, nb, b, dtype):
 
 @pytest.mark.parametrize("dtype", DTYPES)
 @pytest.mark.parametrize("walls", [True, False])
-def test_fused_dfsph_iteration_is_its_composition_bit_for_bit(ext, scene, monkeypatch, dtype,
+def test_fused_dfsph_iteration_is_its_composition_bit_for_bit(ext, scene, monkeypatch, dtype,  # noqa: F811
                                                               walls):
     """PairGradients.residual and .update (one native call each) against the tensor
     operations they fuse, on the jittered dam break with and without its tank's walls, both
