@@ -193,7 +193,8 @@ class PairGradients:
         """One Jacobi update: kappa' = max(kappa + gain r, 0) and the velocities
         v_base + dt a_p(kappa' rho), Adami's wall pressure extrapolated with ``accel``; returns
         (v, kappa'). On the CPU one native call (``native_pairs.cpp``, ``dfsph_update``: bit
-        for bit this composition)."""
+        for bit this composition); its rows of ``accel`` are kept while the same tensor comes
+        back (a solve passes one, never written, to every iteration)."""
         p, nb = self.p, self.nb
         if self.fused is None:
             kappa = (kappa + gain * r).clamp_min(0.0)
