@@ -173,20 +173,33 @@ class PairGradients:
             self.bdx = nb.bdx.t()
             self.cb = self.psi * pair_scale(POLY6_GRAD, nb.br, h)
         self.fused = fused_kernels(p)
-        self._accel = self._accel_rows = None
+        if self.walls and boundary.psi.dtype != p.x.dtype:
+            self.fused = None
+        self._accel, self._accel_version, self._accel_rows = None, -1, None
+
+    def _fused(self, *tensors: torch.Tensor):
+        """The fused kernels when every tensor is a CPU tensor of the particles' dtype (else
+        None: the composition serves, as native_pairs.row_sums falls back for mixed dtypes)."""
+        if self.fused is None:
+            return None
+        dtype = self.p.x.dtype
+        if any(t.device.type != "cpu" or t.dtype != dtype for t in tensors):
+            return None
+        return self.fused
 
     def residual(self, v: torch.Tensor, rho: torch.Tensor, dt: float,
                  density: bool) -> torch.Tensor:
         """The solvers' residual at velocities v: rho + dt Drho/Dt - rho0 (``density``), else
         dt Drho/Dt. On the CPU one native call (``native_pairs.cpp``, ``dfsph_residual``: the
         same operations in the same order as this composition, bit for bit)."""
-        if self.fused is None:
+        fused = self._fused(v, rho)
+        if fused is None:
             rate = dt * self.density_rate(v)
             return rho + rate - self.p.rest_density if density else rate
         nb = self.nb
         woff, bdx, cb = self._wall_args()[:3]
-        return self.fused.dfsph_residual(nb.rows.offsets, self.dx, self.cp, nb.j, woff, bdx, cb,
-                                         axis_rows(v), rho, dt, self.p.rest_density, density)
+        return fused.dfsph_residual(nb.rows.offsets, self.dx, self.cp, nb.j, woff, bdx, cb,
+                                    axis_rows(v), rho, dt, self.p.rest_density, density)
 
     def update(self, kappa: torch.Tensor, gain: torch.Tensor, r: torch.Tensor,
                rho: torch.Tensor, accel: torch.Tensor, v_base: torch.Tensor, dt: float):
@@ -194,19 +207,22 @@ class PairGradients:
         v_base + dt a_p(kappa' rho), Adami's wall pressure extrapolated with ``accel``; returns
         (v, kappa'). On the CPU one native call (``native_pairs.cpp``, ``dfsph_update``: bit
         for bit this composition); its rows of ``accel`` are kept while the same tensor comes
-        back (a solve passes one, never written, to every iteration)."""
+        back unwritten (a solve passes one to every iteration)."""
         p, nb = self.p, self.nb
-        if self.fused is None:
+        fused = None if accel is None else self._fused(kappa, gain, r, rho, accel, v_base)
+        if fused is None:           # (accel None: Akinci's wall term alone, as the composition)
             kappa = (kappa + gain * r).clamp_min(0.0)
             a = pressure_acceleration(p, nb, self.boundary, rho, kappa * rho, accel=accel,
                                       scales=self.scales)
             return v_base + dt * a, kappa
         h, rho0 = p.support, p.rest_density
         k = spiky_gradient_normalisation(p.spacing, h)      # as in pressure_acceleration
-        if accel is not self._accel:                         # the same rows every iteration
-            self._accel, self._accel_rows = accel, axis_rows(accel)
+        version = -1 if accel.is_inference() else accel._version   # no counter: no reuse
+        if accel is not self._accel or version < 0 or version != self._accel_version:
+            self._accel, self._accel_version = accel, version
+            self._accel_rows = axis_rows(accel)          # the same rows every iteration
         woff, bdx, cb, bs, br, bi, bj, psi = self._wall_args()
-        v, kappa = self.fused.dfsph_update(
+        v, kappa = fused.dfsph_update(
             nb.rows.offsets, self.dx, self.scales[0], nb.j, woff, bdx, bs, br, bi, bj, psi,
             kappa, gain, r, rho, self._accel_rows, v_base, k, -p.mass, k / (rho0 * rho0),
             h * h, poly6_coefficient(h), dt)

@@ -23,6 +23,7 @@
 #include <algorithm>
 #include <cmath>
 #include <cstdint>
+#include <initializer_list>
 #include <limits>
 #include <vector>
 
@@ -476,17 +477,46 @@ std::vector<Tensor> geometry(Tensor xa, Tensor a, Tensor xb, Tensor b) {
 //
 // dfsph_residual: the continuity equation's density rate d = sum_j c_ij (v_i - v_j) . dx_ij
 // (+ sum_b c_ib v_i . dx_ib), then r = (rho + d dt) - rho0 (`density`) or d dt.
+// The fused calls' arguments, checked before any loop reads through them (the composition's
+// passes are checked the same way in Python, native_pairs.row_sums): CPU tensors, the floats
+// of one dtype, offsets (n + 1,) int64 from 0 and not decreasing, and every per-pair array as
+// long as its offsets say.
+void check_rows(const Tensor& off, int64_t n, std::initializer_list<const Tensor*> pair,
+                const char* what) {
+  TORCH_CHECK(off.device().is_cpu() && off.scalar_type() == torch::kInt64 && off.dim() == 1 &&
+                  off.numel() == n + 1 && off.is_contiguous(),
+              what, ": offsets must be a contiguous (n + 1,) int64 CPU tensor");
+  const int64_t* o = off.data_ptr<int64_t>();
+  TORCH_CHECK(o[0] == 0, what, ": offsets must start at 0");
+  for (int64_t k = 0; k < n; ++k) TORCH_CHECK(o[k] <= o[k + 1], what, ": offsets decrease");
+  for (const Tensor* t : pair)
+    TORCH_CHECK(t->device().is_cpu() && t->dim() >= 1 && t->size(-1) == o[n], what,
+                ": a per-pair array is not as long as its offsets say (", o[n], " pairs)");
+}
+
+void check_floats(std::initializer_list<const Tensor*> ts, const char* what) {
+  const auto dtype = (*ts.begin())->scalar_type();
+  for (const Tensor* t : ts)
+    TORCH_CHECK(t->device().is_cpu() && t->scalar_type() == dtype, what,
+                ": the float tensors must be CPU tensors of one dtype");
+}
+
 Tensor dfsph_residual(Tensor off, Tensor dxt, Tensor c, Tensor j, Tensor woff, Tensor bdxt,
                       Tensor cb, Tensor vt, Tensor rho, double dt_, double rho0_, bool density) {
   const bool walls = woff.numel() > 0;
+  const int64_t n = rho.numel();
+  check_rows(off, n, {&dxt, &c, &j}, "dfsph_residual");
+  if (walls) check_rows(woff, n, {&bdxt, &cb}, "dfsph_residual (walls)");
+  TORCH_CHECK(vt.dim() == 2 && vt.size(0) == 3 && vt.size(1) == n,
+              "dfsph_residual: velocities must be (3, n) rows");
+  check_floats({&dxt, &c, &vt, &rho}, "dfsph_residual");
+  if (walls) check_floats({&dxt, &bdxt, &cb}, "dfsph_residual");
   Tensor d = continuity(off, dxt, c, j.slice(0, 0, 0), j, vt, false);
   if (walls) d = d + continuity(woff, bdxt, cb, j.slice(0, 0, 0), j.slice(0, 0, 0), vt, true);
   return AT_DISPATCH_FLOATING_TYPES(c.scalar_type(), "dfsph_residual", [&] {
     using T = scalar_t;
     const T dt = dt_, rho0 = rho0_;
     Tensor out = torch::empty_like(d);
-    const int64_t n = d.numel();
-    TORCH_CHECK(rho.numel() == n, "dfsph_residual: rho and the rows differ in length");
     const T* dd = d.data_ptr<T>();
     Vec<T> RHO(rho);
     T* o = out.data_ptr<T>();
@@ -512,9 +542,17 @@ std::vector<Tensor> dfsph_update(Tensor off, Tensor dxt, Tensor s, Tensor j, Ten
                                  double hh_, double cw_, double dt_) {
   const bool walls = woff.numel() > 0;
   const int64_t n = kappa.numel();
-  TORCH_CHECK(off.numel() == n + 1 && gain.numel() == n && r.numel() == n && rho.numel() == n &&
-                  v_base.dim() == 2 && v_base.size(0) == n && v_base.size(1) == 3,
+  TORCH_CHECK(gain.numel() == n && r.numel() == n && rho.numel() == n && v_base.dim() == 2 &&
+                  v_base.size(0) == n && v_base.size(1) == 3 && at.dim() == 2 &&
+                  at.size(0) == 3 && at.size(1) == n,
               "dfsph_update: per-particle lengths differ");
+  check_rows(off, n, {&dxt, &s, &j}, "dfsph_update");
+  check_floats({&dxt, &s, &kappa, &gain, &r, &rho, &at, &v_base}, "dfsph_update");
+  if (walls) {
+    check_rows(woff, n, {&bdxt, &bs, &br, &bi, &bj}, "dfsph_update (walls)");
+    TORCH_CHECK(psi.dim() == 1, "dfsph_update: psi must be (m,)");
+    check_floats({&dxt, &bdxt, &bs, &br, &psi}, "dfsph_update");
+  }
   Tensor kap = torch::empty_like(kappa), dpi = torch::empty_like(kappa);
   Tensor v = torch::empty({n, 3}, v_base.options());
   AT_DISPATCH_FLOATING_TYPES(kappa.scalar_type(), "dfsph_update", [&] {
@@ -534,8 +572,6 @@ std::vector<Tensor> dfsph_update(Tensor off, Tensor dxt, Tensor s, Tensor j, Ten
     std::vector<T> pb;
     Axes<T> D(dxt);
     Idx J(j, n, n);
-    TORCH_CHECK(off.is_contiguous() && (!walls || woff.is_contiguous()),
-                "dfsph_update: contiguous offsets");
     const int64_t* o = off.data_ptr<int64_t>();
     const T* DP = po;
     Axes<T> BD(walls ? bdxt : dxt);
@@ -543,10 +579,8 @@ std::vector<Tensor> dfsph_update(Tensor off, Tensor dxt, Tensor s, Tensor j, Ten
     Idx BJ(walls ? bj : j, walls ? psi.numel() : n, n);
     const int64_t* wo = walls ? woff.data_ptr<int64_t>() : nullptr;
     if (walls) {
-      TORCH_CHECK(woff.numel() == n + 1, "dfsph_update: wall offsets and rows differ");
       const int64_t m = psi.numel();
       Axes<T> A(at);
-      TORCH_CHECK(at.size(1) == n, "dfsph_update: acceleration rows and particles differ");
       Vec<T> BR(br);
       Idx BI(bi, n);
       std::vector<T> num(m, T(0)), den(m, T(0));

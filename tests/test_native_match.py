@@ -109,15 +109,20 @@ def test_the_kernels_check_their_arguments(ext):
     bad = pp.offsets.clone()
     bad[-1] += 1
     with pytest.raises(RuntimeError, match="offsets must run"):
-        ext.sample_sums(bad, pp.p, pp.r, pp.g, v)
+        ext.sample_sums(bad, pp.k, pp.p, pp.r, pp.g, v)
     p_bad = pp.p.clone()
     p_bad[0] = 500
     with pytest.raises(RuntimeError, match="out of range"):
-        ext.spread(pp.offsets, p_bad, pp.r, pp.g, torch.zeros(6, 6, dtype=torch.float64), 500)
+        ext.spread(pp.offsets, pp.k, p_bad, pp.r, pp.g, torch.zeros(6, 6, dtype=torch.float64),
+                   500)
     with pytest.raises(RuntimeError, match="y: contiguous float64"):
-        ext.spread(pp.offsets, pp.p, pp.r, pp.g, torch.zeros(5, 6, dtype=torch.float64), 500)
+        ext.spread(pp.offsets, pp.k, pp.p, pp.r, pp.g, torch.zeros(5, 6, dtype=torch.float64),
+                   500)
+    shuffled = pp.k.flip(0).contiguous()          # pairs not sorted by point
+    with pytest.raises(RuntimeError, match="sorted by match point"):
+        ext.block_sums(pp.offsets, shuffled, pp.p, pp.r, pp.g)
     with pytest.raises(RuntimeError, match="r: float64"):
-        ext.block_sums(pp.offsets, pp.p, pp.r.float(), pp.g)
+        ext.block_sums(pp.offsets, pp.k, pp.p, pp.r.float(), pp.g)
 
 
 def test_native_off_runs_the_torch_path(monkeypatch):
@@ -125,3 +130,20 @@ def test_native_off_runs_the_torch_path(monkeypatch):
     monkeypatch.setenv("SPHGRAPH_NATIVE", "0")
     assert sampling.native_kernels(pp) is None and correction.native_kernels(pp) is None
     assert torch.equal(sample_sums(pp, v), sample_sums_torch(pp, v))
+
+
+def test_a_non_contiguous_v_and_a_float32_y_give_the_torch_results(ext):
+    x, v, pp, _ = cloud(2000, 12, 6)
+    vt = torch.randn(3, 2000, generator=torch.Generator().manual_seed(9))
+    assert not vt.t().is_contiguous()
+    assert torch.equal(sample_sums(pp, vt.t()), sample_sums_torch(pp, vt.t()))
+    y = torch.randn(12, 6, generator=torch.Generator().manual_seed(10))      # float32
+    assert torch.equal(spread(pp, y), spread_torch(pp, y))
+
+
+def test_the_pairs_come_sorted_by_point(ext):
+    """The offsets bound each point's run only because the search's pairs are sorted by
+    query: check the contract the kernels rely on."""
+    for n, k, seed in CASES:
+        _, _, pp, _ = cloud(n, k, seed)
+        assert bool((pp.k[1:] >= pp.k[:-1]).all())

@@ -528,3 +528,79 @@ def test_row_offsets_are_searchsorteds(ext, monkeypatch):
     assert native.row_offsets(torch.tensor([-1, 0]), 3) is None
     monkeypatch.setenv("SPHGRAPH_NATIVE", "0")
     assert native.row_offsets(torch.tensor([0, 1]), 3) is None           # off: searchsorted
+
+
+def test_fused_dfsph_iteration_is_the_same_on_one_and_two_threads(ext, scene):  # noqa: F811
+    p, b = scene
+    nb = search(0.1).run(ctx(), p, b)["neighbours"]
+    rho = density.summation_density(p, nb, b)
+    grads = dfsph.PairGradients(p, nb, b)
+    gain = 0.5 * grads.alpha(rho) / (2e-3 * 2e-3)
+    g = torch.tensor([0.0, -9.81, 0.0]).expand(p.n, 3)          # expanded: not contiguous
+    threads = torch.get_num_threads()
+    out = []
+    try:
+        for t in (1, 2):
+            torch.set_num_threads(t)
+            r = grads.residual(p.v, rho, 2e-3, True)
+            out.append((r, *grads.update(torch.zeros_like(rho), gain, r, rho, g, p.v, 2e-3)))
+    finally:
+        torch.set_num_threads(threads)
+    assert all(torch.equal(a, b) for a, b in zip(*out))
+
+
+def test_fused_dfsph_with_walls_out_of_reach_runs_without_wall_terms(ext, scene):  # noqa: F811
+    """A boundary whose samples no particle reaches: no wall pairs, so the fused calls take
+    the no-wall path, as the composition does."""
+    from dataclasses import replace
+    p, b = scene
+    far = replace(b, x=b.x + 100.0, index=None)
+    nb = search(0.1).run(ctx(), p, far)["neighbours"]
+    assert nb.bi.numel() == 0
+    rho = density.summation_density(p, nb, far)
+    grads = dfsph.PairGradients(p, nb, far)
+    assert grads.fused is not None and not grads.walls
+    gain = 0.5 * grads.alpha(rho) / (2e-3 * 2e-3)
+    g = torch.tensor([0.0, -9.81, 0.0]).expand(p.n, 3)
+    got = (grads.residual(p.v, rho, 2e-3, True),)
+    got += grads.update(torch.zeros_like(rho), gain, got[0], rho, g, p.v, 2e-3)
+    grads.fused = None
+    want = (grads.residual(p.v, rho, 2e-3, True),)
+    want += grads.update(torch.zeros_like(rho), gain, want[0], rho, g, p.v, 2e-3)
+    assert all(torch.equal(a, w) for a, w in zip(got, want))
+
+
+def test_fused_dfsph_kernels_check_their_arguments(ext, scene):  # noqa: F811
+    p, b = scene
+    nb = search(0.1).run(ctx(), p, b)["neighbours"]
+    rho = density.summation_density(p, nb, b)
+    grads = dfsph.PairGradients(p, nb, b)
+    woff, bdx, cb, bs, br, bi, bj, psi = grads._wall_args()
+    vt = p.v.t().contiguous()
+    k = torch.zeros_like(rho)
+    at = torch.zeros(3, p.n)
+
+    def update(**kw):
+        a = dict(off=nb.rows.offsets, dxt=grads.dx, s=grads.scales[0], j=nb.j, woff=woff,
+                 bdxt=bdx, bs=bs, br=br, bi=bi, bj=bj, psi=psi, kappa=k, gain=k, r=k, rho=rho,
+                 at=at, v_base=p.v)
+        a.update(kw)
+        return ext.dfsph_update(*a.values(), 1.0, -p.mass, 1e-6, p.support ** 2, 1.0, 1e-3)
+
+    update()                                                   # consistent: runs
+    with pytest.raises(RuntimeError, match="not as long as its offsets"):
+        update(s=grads.scales[0][:-1])
+    with pytest.raises(RuntimeError, match="not as long as its offsets"):
+        update(br=torch.cat([br, br]))
+    with pytest.raises(RuntimeError, match="offsets"):
+        update(off=nb.rows.offsets[:-1])
+    with pytest.raises(RuntimeError, match="one dtype"):
+        update(rho=rho.double())
+    with pytest.raises(RuntimeError, match="per-particle lengths"):
+        update(at=torch.zeros(3, p.n - 1))
+    with pytest.raises(RuntimeError, match="not as long as its offsets"):
+        ext.dfsph_residual(nb.rows.offsets, grads.dx, grads.cp[:-1], nb.j, woff, bdx, cb, vt,
+                           rho, 1e-3, 1000.0, True)
+    with pytest.raises(RuntimeError, match="velocities"):
+        ext.dfsph_residual(nb.rows.offsets, grads.dx, grads.cp, nb.j, woff, bdx, cb, vt[:, 1:],
+                           rho, 1e-3, 1000.0, True)

@@ -88,7 +88,7 @@ def block_sums(pp: PointPairs) -> torch.Tensor:
     ext = native_kernels(pp)
     if ext is None:
         return block_sums_torch(pp)
-    return ext.block_sums(pp.offsets, pp.p, pp.r, pp.g)
+    return ext.block_sums(pp.offsets, pp.k, pp.p, pp.r, pp.g)
 
 
 def block_sums_torch(pp: PointPairs) -> torch.Tensor:
@@ -105,9 +105,10 @@ def spread(pp: PointPairs, y: torch.Tensor) -> torch.Tensor:
     On the CPU one native pass (``native_match.cpp``, bit for bit), else
     :func:`spread_torch`."""
     ext = native_kernels(pp)
-    if ext is None:
+    if ext is None or y.device.type != "cpu":
         return spread_torch(pp, y)
-    return ext.spread(pp.offsets, pp.p, pp.r, pp.g, y.contiguous(), pp.particles)
+    # float64 as the torch body promotes y against G and r (the same values)
+    return ext.spread(pp.offsets, pp.k, pp.p, pp.r, pp.g, y.double().contiguous(), pp.particles)
 
 
 def spread_torch(pp: PointPairs, y: torch.Tensor) -> torch.Tensor:

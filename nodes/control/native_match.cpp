@@ -14,6 +14,7 @@
 // order is fixed.
 #include <torch/extension.h>
 
+#include <cmath>
 #include <cstdint>
 #include <limits>
 
@@ -21,7 +22,8 @@ namespace {
 
 using torch::Tensor;
 
-void check_pairs(const Tensor& offsets, const Tensor& p, const Tensor& r, const Tensor& g) {
+void check_pairs(const Tensor& offsets, const Tensor& k, const Tensor& p, const Tensor& r,
+                 const Tensor& g) {
   TORCH_CHECK(offsets.dtype() == torch::kInt64 && offsets.dim() == 1 && offsets.numel() >= 1,
               "offsets: int64 (K + 1)");
   TORCH_CHECK(p.dtype() == torch::kInt64 && p.dim() == 1, "p: int64 (P)");
@@ -30,12 +32,20 @@ void check_pairs(const Tensor& offsets, const Tensor& p, const Tensor& r, const 
               "r: float64 (P, 3)");
   TORCH_CHECK(g.dtype() == torch::kFloat64 && g.dim() == 1 && g.size(0) == p.size(0),
               "g: float64 (P)");
-  for (const Tensor* t : {&offsets, &p, &r, &g})
+  TORCH_CHECK(k.dtype() == torch::kInt64 && k.dim() == 1 && k.size(0) == p.size(0),
+              "k: int64 (P)");
+  for (const Tensor* t : {&offsets, &k, &p, &r, &g})
     TORCH_CHECK(t->device().is_cpu() && t->is_contiguous(), "CPU contiguous tensors");
   const int64_t* o = offsets.data_ptr<int64_t>();
+  const int64_t* kq = k.data_ptr<int64_t>();
   const int64_t kk = offsets.numel() - 1;
   TORCH_CHECK(o[0] == 0 && o[kk] == p.size(0), "offsets must run from 0 to the pair count");
-  for (int64_t k = 0; k < kk; ++k) TORCH_CHECK(o[k] <= o[k + 1], "offsets must not decrease");
+  for (int64_t c = 0; c < kk; ++c) {
+    TORCH_CHECK(o[c] <= o[c + 1], "offsets must not decrease");
+    for (int64_t q = o[c]; q < o[c + 1]; ++q)     // the pairs sorted by point, as they bound
+      TORCH_CHECK(kq[q] == c, "pair ", q, " belongs to point ", kq[q], ", not ", c,
+                  ": the pairs must be sorted by match point");
+  }
 }
 
 void check_index(const Tensor& p, int64_t n) {
@@ -76,7 +86,7 @@ Tensor sample_sums_impl(const Tensor& offsets, const Tensor& p, const Tensor& r,
       double c[3];
       cross(gv, rq, c);
       s[0] += w;
-      s[1] = w > s[1] ? w : s[1];
+      s[1] = (w > s[1] || std::isnan(w)) ? w : s[1];   // NaN kept, as amax keeps it
       for (int a = 0; a < 3; ++a) {
         s[2 + a] += w * gv[a];
         s[5 + a] += w * c[a];
@@ -87,8 +97,8 @@ Tensor sample_sums_impl(const Tensor& offsets, const Tensor& p, const Tensor& r,
   return out;
 }
 
-Tensor sample_sums(Tensor offsets, Tensor p, Tensor r, Tensor g, Tensor v) {
-  check_pairs(offsets, p, r, g);
+Tensor sample_sums(Tensor offsets, Tensor k, Tensor p, Tensor r, Tensor g, Tensor v) {
+  check_pairs(offsets, k, p, r, g);
   TORCH_CHECK(v.device().is_cpu() && v.is_contiguous() && v.dim() == 2 && v.size(1) == 3,
               "v: CPU contiguous (N, 3)");
   check_index(p, v.size(0));
@@ -99,8 +109,8 @@ Tensor sample_sums(Tensor offsets, Tensor p, Tensor r, Tensor g, Tensor v) {
 
 // per point: sum g^2 (1), sum g^2 r (3), sum (g^2 r_a) r_b (9, row-major): (K, 13)
 // (correction.block_inverses)
-Tensor block_sums(Tensor offsets, Tensor p, Tensor r, Tensor g) {
-  check_pairs(offsets, p, r, g);
+Tensor block_sums(Tensor offsets, Tensor k, Tensor p, Tensor r, Tensor g) {
+  check_pairs(offsets, k, p, r, g);
   const int64_t kk = offsets.numel() - 1;
   auto out = torch::zeros({kk, 13}, r.options());
   const int64_t* o = offsets.data_ptr<int64_t>();
@@ -125,9 +135,10 @@ Tensor block_sums(Tensor offsets, Tensor p, Tensor r, Tensor g) {
 
 // dv (N, 3) of the multipliers y (K, 6): dv_p = sum_k g_kp (lambda_k + cross(r_kp, mu_k)),
 // summed in pair order (correction.spread)
-Tensor spread(Tensor offsets, Tensor p, Tensor r, Tensor g, Tensor y, int64_t n) {
-  check_pairs(offsets, p, r, g);
-  TORCH_CHECK(y.dtype() == torch::kFloat64 && y.is_contiguous() && y.dim() == 2 &&
+Tensor spread(Tensor offsets, Tensor k, Tensor p, Tensor r, Tensor g, Tensor y, int64_t n) {
+  check_pairs(offsets, k, p, r, g);
+  TORCH_CHECK(y.device().is_cpu() && y.dtype() == torch::kFloat64 && y.is_contiguous() &&
+                  y.dim() == 2 &&
                   y.size(1) == 6 && y.size(0) == offsets.numel() - 1,
               "y: contiguous float64 (K, 6)");
   check_index(p, n);

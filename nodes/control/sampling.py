@@ -89,9 +89,9 @@ def sample_sums(pp: PointPairs, v: torch.Tensor) -> torch.Tensor:
     """(K, 11) per point: sum G, max G (at least 0), sum G v, sum G cross(v, r), sum G r.
     On the CPU one native pass; else (and as its reference) :func:`sample_sums_torch`."""
     ext = native_kernels(pp)
-    if ext is None or v.dtype not in (torch.float32, torch.float64):
+    if ext is None or v.device.type != "cpu" or v.dtype not in (torch.float32, torch.float64):
         return sample_sums_torch(pp, v)
-    return ext.sample_sums(pp.offsets, pp.p, pp.r, pp.g, v.contiguous())
+    return ext.sample_sums(pp.offsets, pp.k, pp.p, pp.r, pp.g, v.contiguous())
 
 
 def sample_sums_torch(pp: PointPairs, v: torch.Tensor) -> torch.Tensor:
