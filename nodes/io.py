@@ -9,7 +9,8 @@ A node never opens files itself: it asks the run context for a channel or a tabl
     table.append([t, x])
 
 Without ``--out`` the runtime hands out outputs that discard everything. Nodes that read a
-previous run's log (the matcher reads the preview's keyframes) call ``ctx.read_topic``.
+previous run's log (the matcher reads the preview's keyframes) call ``ctx.read_topic`` (or
+``ctx.read_topics``, several topics in one pass).
 """
 from __future__ import annotations
 
@@ -52,6 +53,11 @@ class RunContext(Protocol):
         at ``path``, up to its last complete chunk, and a one-line note saying what was
         recovered when the file is damaged (None when it is complete). Raises ValueError with a
         one-line message when the file is missing or not MCAP."""
+
+    def read_topics(self, path: str, topics: Sequence[str]
+                    ) -> tuple[dict[str, list[tuple[float, Any]]], str | None]:
+        """:meth:`read_topic` for several topics in one pass over the file: their messages by
+        topic (an empty list for a topic the file lacks) and the damage note."""
 
     def reserve(self, node_id: str, kind: str, count: int, param: str, spacing: float) -> None:
         """Called before a node creates ``count`` particles (``kind`` "fluid") or wall samples

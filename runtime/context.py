@@ -46,10 +46,18 @@ class Context:
 
     def read_topic(self, path: str, topic: str):
         """See ``nodes.io.RunContext.read_topic``: recovers what a damaged file still holds."""
+        messages, damage = self.read_topics(path, [topic])
+        return messages[topic], damage
+
+    def read_topics(self, path: str, topics):
+        """See ``nodes.io.RunContext.read_topics``: one scan of the file for all of them."""
         from sphgraph.runtime.mcap_read import recover_messages
         from sphgraph.runtime.outdir import lock_holder
-        rec = recover_messages(path, topic)
-        messages = [(t, msg) for _, t, msg in rec]
+        topics = list(topics)
+        rec = recover_messages(path, topics)
+        messages: dict[str, list] = {t: [] for t in topics}
+        for topic, t, msg in rec:
+            messages[topic].append((t, msg))
         if not rec.report.damaged:
             return messages, None
         holder = lock_holder(Path(path))

@@ -45,18 +45,26 @@ class KeyframeController(Node):
     outputs = {"particles": Port(PARTICLES, "with corrected velocities")}
     Params = KeyframeParams
 
-    def read_topic(self, ctx, topic: str, parse, what: str):
-        """``parse`` of the decoded messages of ``topic`` in the keyframe file (a NodeError
-        naming ``keyframes`` when it cannot be read), and release time after which control
-        stops (coverage, damage: module docstring)."""
-        q = self.params
-        path = Path(q.keyframes)
+    def read_topics(self, ctx, wanted):
+        """For each ``(topic, parse, what)`` of ``wanted``: ``parse`` of the decoded messages of
+        ``topic`` in the keyframe file and the release time after which control stops
+        (coverage, damage: module docstring); a NodeError naming ``keyframes`` when the file
+        cannot be read. The file is read once (the preview's log holds its particles too)."""
+        path = Path(self.params.keyframes)
         try:
-            messages, damage = ctx.read_topic(str(path), topic)
-            track = parse(messages)
+            messages, damage = ctx.read_topics(str(path), [w[0] for w in wanted])
+            tracks = [parse(messages[topic]) for topic, parse, _ in wanted]
         except ValueError as e:  # the reader's errors name the file already
             text = str(e) if str(e).startswith(str(path)) else f"{path}: {e}"
             raise NodeError(self.id, text, "keyframes") from None
+        return [self._coverage(ctx, track, damage, what)
+                for track, (_, _, what) in zip(tracks, wanted)]
+
+    def _coverage(self, ctx, track, damage: str | None, what: str):
+        """(track, release time): when control stops, from the track's end, the file's damage
+        and ``coverage`` (module docstring)."""
+        q = self.params
+        path = Path(q.keyframes)
         start, end = float(track.times[0]), float(track.times[-1])
         count = len(track.times)
         tol = 1e-9 * max(1.0, abs(ctx.end_time))
@@ -75,11 +83,14 @@ class KeyframeController(Node):
             return track, end
         return track, math.inf
 
-    def read_keyframes(self, ctx) -> None:
+    def read_keyframes(self, ctx, also=()) -> list:
+        """Read the keyframes (``self.track``, ``self.release_after``) and, in the same pass
+        over the file, the ``(topic, parse, what)`` of ``also``: their (track, release)."""
         self.track: KeyframeTrack
-        self.track, self.release_after = self.read_topic(ctx, KEYFRAME_TOPIC,
-                                                         track_from_messages, "keyframes")
+        (self.track, self.release_after), *others = self.read_topics(
+            ctx, [(KEYFRAME_TOPIC, track_from_messages, "keyframes"), *also])
         self._checked = False
+        return others
 
     # -- checks -------------------------------------------------------------------------------
     def _check_points(self, points: MatchPoints | None) -> None:

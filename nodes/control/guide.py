@@ -87,10 +87,9 @@ class Guide(KeyframeController):
     Params = GuideParams
 
     def setup(self, ctx):
-        self.read_keyframes(ctx)
         self.guide: GuideTrack
-        self.guide, release = self.read_topic(ctx, GUIDE_TOPIC, track_from_guide_messages,
-                                              "guide frames")
+        [(self.guide, release)] = self.read_keyframes(
+            ctx, also=[(GUIDE_TOPIC, track_from_guide_messages, "guide frames")])
         self.release_after = min(self.release_after, release)
         self.channel = ctx.output.channel("/control/residuals", GUIDE_RESIDUALS,
                                           scalar_series_schema(GUIDE_RESIDUALS, GUIDE_FIELDS))
