@@ -312,3 +312,56 @@ def test_native_frame_decoding_is_the_torch_frame_bit_for_bit(ext, shape, monkey
     want = track_from_guide_messages(msgs)._frame(1)
     assert torch.equal(got[0], want[0]) and torch.equal(got[1], want[1])
     assert bool(want[1].abs().max() > 0)
+
+
+def sparse_fields(shape, lo, hi, seed=0):
+    """Fields (4, *shape) zero outside the cells [lo, hi), a -0 at the box's corner."""
+    g = torch.Generator().manual_seed(seed)
+    f = torch.zeros(4, *shape)
+    box = tuple(slice(a, b) for a, b in zip(lo, hi))
+    f[(slice(None),) + box] = torch.rand(4, *[b - a for a, b in zip(lo, hi)], generator=g) - 0.3
+    f[(1,) + tuple(a for a in lo)] = -0.0
+    f[(0,) + tuple(b - 1 for b in hi)] = 2.0
+    return f
+
+
+@pytest.mark.parametrize("native_on", [True, False])
+def test_guide_frames_store_their_active_box_and_decode_bit_for_bit(native_on, monkeypatch):
+    """A frame stores the box of cells whose float16 value is not +0 (a -0 counts: it is
+    kept); decoded natively or in Python it is the float16 rounding of the fields everywhere,
+    bit for bit, and its d phi / dt is the whole-grid frame's."""
+    from sphgraph.nodes.control.guide_track import active_box, guide_message, \
+        track_from_guide_messages
+    if not native_on:
+        monkeypatch.setenv("SPHGRAPH_NATIVE", "0")
+    shape, lo, hi = (20, 9, 13), [3, 0, 5], [17, 6, 12]
+    f = sparse_fields(shape, lo, hi)
+    assert active_box(f) == (lo, hi)
+    grid = GuideGrid((0.0, 0.0, 0.0), 0.0227, shape, 0.0227, None)
+    m = guide_message(0.0, 0, 0.045, grid, f)
+    assert m["box"] == [lo, hi]
+    whole = dict(m)                          # an earlier file's message: the whole grid
+    del whole["box"]
+    whole["phi"], whole["momentum"] = guide_grid.encode(f[0]), guide_grid.encode(f[1:])
+    assert len(m["phi"]) < len(whole["phi"]) / 2
+    boxed, full = (track_from_guide_messages([(0.0, x)])._frame(0) for x in (m, whole))
+    rounded = f.to(torch.float16).float()
+    assert torch.equal(boxed[0].view(torch.int32), rounded.view(torch.int32))
+    assert torch.equal(full[0].view(torch.int32), rounded.view(torch.int32))
+    assert torch.equal(boxed[1], full[1])
+
+
+def test_an_empty_frame_and_a_bad_box(monkeypatch):
+    from sphgraph.nodes.control.guide_track import active_box, guide_message, \
+        track_from_guide_messages
+    shape = (6, 5, 4)
+    grid = GuideGrid((0.0, 0.0, 0.0), 0.0227, shape, 0.0227, None)
+    zero = torch.zeros(4, *shape)
+    assert active_box(zero) == ([0, 0, 0], [0, 0, 0])
+    m = guide_message(0.0, 0, 0.045, grid, zero)
+    assert m["phi"] == "" and m["momentum"] == ""
+    f, rate = track_from_guide_messages([(0.0, m)])._frame(0)
+    assert torch.equal(f, zero) and torch.equal(rate, torch.zeros(shape))
+    for bad in ([[0, 0, 0], [7, 5, 4]], [[2, 0, 0], [1, 5, 4]], [[0, 0], [1, 1]], "x"):
+        with pytest.raises(ValueError, match="guide frame 0 .*malformed"):
+            track_from_guide_messages([(0.0, {**m, "box": bad})])._frame(0)

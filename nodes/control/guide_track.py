@@ -6,10 +6,14 @@ One message (schema ``sphgraph.control.Guide``, JSON, registered in the file) pe
     {"time": t, "step": n, "spacing": s_LR,
      "grid": {"lo": [x, y, z], "cell": c, "shape": [nx, ny, nz], "sigma": sigma,
               "walls": [[lo], [hi]] or null},
-     "encoding": "float16-le-base64",
-     "phi": "<nx*ny*nz values>", "momentum": "<3*nx*ny*nz values: Mx, then My, then Mz>"}
+     "encoding": "float16-le-base64", "box": [[i0, j0, k0], [i1, j1, k1]],
+     "phi": "<values>", "momentum": "<3 x values: Mx, then My, then Mz>"}
 
-(C order over (x, y, z); definitions in :mod:`nodes.control.guide_grid`.)
+(C order over (x, y, z); definitions in :mod:`nodes.control.guide_grid`.) The fields are
+stored over ``box``, the cells [i0, i1) x [j0, j1) x [k0, k1) that hold every cell whose
+float16 value is not +0 (``active_box``): the tank above the water and ahead of the surge is
+zero, about half of an obstacle dam-break frame. A message without ``box`` (an earlier file)
+holds the whole grid.
 
 Between two guide frames k-1 and k (times t0 < t <= t1, s = (t - t0) / (t1 - t0), h = t1 - t0)
 the HR run takes phi by cubic Hermite interpolation in time, with the time derivative the
@@ -69,6 +73,11 @@ GUIDE_SCHEMA = {
         "encoding": {"type": "string", "enum": [ENCODING],
                      "description": "float16 little-endian values, C order over (x, y, z), "
                                     "base64"},
+        "box": {"type": "array", "minItems": 2, "maxItems": 2,
+                "items": {"type": "array", "items": {"type": "integer", "minimum": 0},
+                          "minItems": 3, "maxItems": 3},
+                "description": "the cells [lo, hi) per axis the fields are stored over; every "
+                               "other cell is zero (absent: the whole grid)"},
         "phi": {"type": "string", "description": "volume fraction of fluid per cell, smoothed"},
         "momentum": {"type": "string", "description": "momentum per volume [m/s]: the x, y "
                      "and z components, each a whole grid, one after the other"},
@@ -77,11 +86,42 @@ GUIDE_SCHEMA = {
 }
 
 
+def active_box(fields: torch.Tensor) -> tuple[list[int], list[int]]:
+    """([i0, j0, k0], [i1, j1, k1]): the smallest box of cells holding every cell where some
+    field (4, nx, ny, nz) is not +0 once rounded to float16 (bits, so that a -0 is kept and
+    everything outside decodes to exactly what was encoded); ([0, 0, 0], [0, 0, 0]) if none."""
+    bits = fields.detach().cpu().to(torch.float16).view(torch.int16)
+    held = (bits != 0).any(0)
+    lo, hi = [], []
+    for axis in range(3):
+        used = held.any(dim=[a for a in range(3) if a != axis]).nonzero()
+        if used.numel() == 0:
+            return [0, 0, 0], [0, 0, 0]
+        lo.append(int(used[0]))
+        hi.append(int(used[-1]) + 1)
+    return lo, hi
+
+
 def guide_message(time: float, step: int, spacing: float, grid: GuideGrid,
                   fields: torch.Tensor) -> dict:
-    """The record of fields (4, nx, ny, nz): phi, then M."""
+    """The record of fields (4, nx, ny, nz): phi, then M, over their :func:`active_box`."""
+    lo, hi = active_box(fields)
+    block = fields[:, lo[0]:hi[0], lo[1]:hi[1], lo[2]:hi[2]]
     return {"time": time, "step": step, "spacing": spacing, "grid": grid.describe(),
-            "encoding": ENCODING, "phi": encode(fields[0]), "momentum": encode(fields[1:])}
+            "encoding": ENCODING, "box": [lo, hi], "phi": encode(block[0]),
+            "momentum": encode(block[1:])}
+
+
+def _box(m: dict, shape) -> list[int] | None:
+    """The message's box as (i0, j0, k0, i1, j1, k1), None without one (ValueError if it is
+    not inside the grid)."""
+    if "box" not in m:
+        return None
+    lo, hi = m["box"]
+    b = [int(v) for v in (*lo, *hi)]
+    if len(b) != 6 or not all(0 <= b[a] <= b[a + 3] <= shape[a] for a in range(3)):
+        raise ValueError(f"box {m['box']} is not inside the grid {list(shape)}")
+    return b
 
 
 @dataclass
@@ -111,16 +151,21 @@ class GuideTrack:
         """(fields, d phi / dt = -div M) of guide frame i, decoded and differentiated once."""
         if i in self._decoded:
             return self._decoded[i]
-        m, n = self.messages[i], self.grid.cells
+        m, shape = self.messages[i], self.grid.shape
         ext = native_kernels()
         try:
-            texts = m["phi"], m["momentum"]
+            texts, box = (m["phi"], m["momentum"]), _box(m, shape)
             if ext is not None and all(isinstance(t, str) and t.isascii() for t in texts):
                 # one native call: both fields into one buffer and d phi / dt (bit for bit)
-                entry = ext.decode_frame(*texts, list(self.grid.shape), float(self.grid.cell))
+                entry = ext.decode_frame(*texts, list(shape), float(self.grid.cell),
+                                         box or [])
             else:
-                f = torch.cat([decode(texts[0], n), decode(texts[1], 3 * n)])
-                f = f.reshape(4, *self.grid.shape)
+                b = box or [0, 0, 0, *shape]
+                size = [b[a + 3] - b[a] for a in range(3)]
+                count = size[0] * size[1] * size[2]
+                block = torch.cat([decode(texts[0], count), decode(texts[1], 3 * count)])
+                f = torch.zeros(4, *shape)
+                f[:, b[0]:b[3], b[1]:b[4], b[2]:b[5]] = block.reshape(4, *size)
                 entry = (f, -self.divergence(f[1:]))
         except (KeyError, TypeError, ValueError) as e:
             raise ValueError(f"guide frame {i} (t = {self.times[i]:.6g} s): malformed "

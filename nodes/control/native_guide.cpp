@@ -564,15 +564,36 @@ Tensor decode_half(const std::string& text, int64_t count) {
 
 // One guide frame: (fields (4, nx, ny, nz) decoded from the phi and momentum texts,
 // d phi / dt = -div M by torch.gradient's differences: central inside, one-sided at the faces,
-// 0 along an axis of one cell; the axes summed x, y, z as GuideTrack.divergence).
+// 0 along an axis of one cell; the axes summed x, y, z as GuideTrack.divergence). ``box``
+// (i0, j0, k0, i1, j1, k1), empty for the whole grid: the texts hold only the cells
+// [i0, i1) x [j0, j1) x [k0, k1), every other cell is zero (guide_track.active_box).
 std::tuple<Tensor, Tensor> decode_frame(const std::string& phi, const std::string& momentum,
-                                        std::vector<int64_t> shape, double cell) {
+                                        std::vector<int64_t> shape, double cell,
+                                        std::vector<int64_t> box) {
   TORCH_CHECK(shape.size() == 3, "shape: three values");
   const int64_t nx = shape[0], ny = shape[1], nz = shape[2], n = nx * ny * nz;
   Tensor f = torch::empty({4, nx, ny, nz}, torch::kFloat);
   float* F = f.data_ptr<float>();
-  decode_half_into(phi, n, F);
-  decode_half_into(momentum, 3 * n, F + n);
+  if (box.empty()) {
+    decode_half_into(phi, n, F);
+    decode_half_into(momentum, 3 * n, F + n);
+  } else {
+    if (box.size() != 6) throw pybind11::value_error("box: six values");
+    const int64_t i0 = box[0], j0 = box[1], k0 = box[2], i1 = box[3], j1 = box[4], k1 = box[5];
+    if (!(0 <= i0 && i0 <= i1 && i1 <= nx && 0 <= j0 && j0 <= j1 && j1 <= ny && 0 <= k0 &&
+          k0 <= k1 && k1 <= nz))
+      throw pybind11::value_error("box: outside the grid");
+    const int64_t bx = i1 - i0, by = j1 - j0, bz = k1 - k0, m = bx * by * bz;
+    std::vector<float> block(4 * m);
+    decode_half_into(phi, m, block.data());
+    decode_half_into(momentum, 3 * m, block.data() + m);
+    std::fill(F, F + 4 * n, 0.0f);
+    for (int64_t c = 0; c < 4; ++c)
+      for (int64_t i = 0; i < bx; ++i)
+        for (int64_t j = 0; j < by; ++j)
+          std::copy_n(block.data() + ((c * bx + i) * by + j) * bz, bz,
+                      F + c * n + ((i0 + i) * ny + (j0 + j)) * nz + k0);
+  }
   Tensor rate = torch::empty({nx, ny, nz}, torch::kFloat);
   float* R = rate.data_ptr<float>();
   const float h = static_cast<float>(cell);
