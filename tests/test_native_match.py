@@ -1,9 +1,10 @@
 """The native match-point kernels (nodes/control/native_match.cpp) against their torch bodies,
 bit for bit (the same float64 products, summed from zero in pair order): the samples' sums,
 the correction's block sums and the spread of the multipliers, on random clouds with
-overlapping match points, empty ones and radii of their own; the whole minimum-norm
-correction with and without them; their argument checks; and SPHGRAPH_NATIVE=0 runs the torch
-path."""
+overlapping match points, empty ones and radii of their own; the conjugate-gradient loop
+against the tensor loop to float64 rounding (its dot products sum in another order), with the
+same iterations; the whole minimum-norm correction with and without them; their argument
+checks; and SPHGRAPH_NATIVE=0 runs the torch path."""
 import pytest
 import torch
 
@@ -67,7 +68,7 @@ def test_block_sums_and_spread_are_the_torch_bodies_bit_for_bit(ext, n, k, seed)
     assert torch.equal(moved, inside)
 
 
-def test_the_whole_correction_is_the_torch_correction_bit_for_bit(ext, monkeypatch):
+def test_the_whole_correction_is_the_torch_correction(ext, monkeypatch):
     x, v, pp, pts = cloud(4000, 40, 7)
     goal = torch.randn(40, 6, generator=torch.Generator().manual_seed(8), dtype=torch.float64)
 
@@ -87,8 +88,39 @@ def test_the_whole_correction_is_the_torch_correction_bit_for_bit(ext, monkeypat
                      s_torch.centroid, s_torch.sparse)):
         assert torch.equal(a, b)
     assert native.iterations == torch_.iterations > 1          # the points overlap: CG iterates
-    assert torch.equal(native.dv, torch_.dv)
-    assert (native.residual_d1, native.residual_d2) == (torch_.residual_d1, torch_.residual_d2)
+    # the CG's dot products are summed in another order: float64 rounding apart
+    scale = float(torch_.dv.abs().max())
+    assert torch.allclose(native.dv, torch_.dv, rtol=0, atol=1e-10 * scale)
+    assert native.residual_d1 == pytest.approx(torch_.residual_d1, rel=1e-6, abs=1e-10)
+    assert native.residual_d2 == pytest.approx(torch_.residual_d2, rel=1e-6, abs=1e-10)
+    assert native.converged == torch_.converged
+
+
+@pytest.mark.parametrize("tolerance,iterations", [(1e-7, 30), (1e-12, 4), (1e-3, 30)])
+def test_the_native_cg_is_the_torch_loop(ext, tolerance, iterations):
+    """min_norm_cg against the tensor loop it replaces (correction._cg_torch) on the same
+    blocks and right-hand side: the same iterations and stopping reason, the multipliers to
+    float64 rounding; converged, stopped by max_iterations, and a loose tolerance."""
+    x, v, pp, pts = cloud(3000, 30, 11)
+    s = sample(pp, v)
+    act = (~s.sparse).double().unsqueeze(-1)
+    g = torch.randn(30, 6, generator=torch.Generator().manual_seed(12), dtype=torch.float64)
+    sg = s.sum_g.unsqueeze(-1)
+    b = act * sg * g * torch.tensor([0.1, 0.1, 0.1, 1e-3, 1e-3, 1e-3], dtype=torch.float64)
+    scale = torch.cat([sg.expand(30, 3), sg * pts.radius.double().unsqueeze(-1).expand(30, 3)],
+                      -1).clamp_min(1e-300)
+    pinv = correction.block_inverses(pp, pts.radius)
+    want = correction._cg_torch(pp, b, act, scale, pinv, tolerance, iterations)
+    y, it, r1, r2 = ext.min_norm_cg(pp.offsets, pp.k, pp.p, pp.r, pp.g, pinv.contiguous(), b,
+                                    act.reshape(-1).contiguous(), scale, pp.particles,
+                                    tolerance, iterations)
+    got = correction.spread(pp, act * y)
+    assert it == want.iterations and it >= 1
+    assert torch.allclose(got, want.dv, rtol=0, atol=1e-10 * float(want.dv.abs().max()))
+    # a residual left near rounding level (converged far below the tolerance) is noise there
+    assert (r1, r2) == pytest.approx((want.residual_d1, want.residual_d2), rel=1e-6,
+                                     abs=1e-3 * tolerance)
+    assert (max(r1, r2) <= tolerance) == want.converged
 
 
 def test_no_pairs_and_no_points(ext):

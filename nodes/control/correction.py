@@ -140,6 +140,22 @@ def min_norm_correction(pp: PointPairs, sum_g: torch.Tensor, delta1: torch.Tenso
     scale = torch.cat([s.expand(kk, 3), s * radius.double().unsqueeze(-1).expand(kk, 3)], -1)
     scale = scale.clamp_min(1e-300)
     pinv = block_inverses(pp, radius)
+    ext = native_kernels(pp)
+    if ext is not None:       # the same loop in one native call (float64 rounding apart)
+        y, it, r1, r2 = ext.min_norm_cg(pp.offsets, pp.k, pp.p, pp.r, pp.g, pinv.contiguous(),
+                                        b.contiguous(), act.reshape(-1).contiguous(),
+                                        scale.contiguous(), n, float(tolerance),
+                                        int(max_iterations))
+        dv = spread(pp, act * y)
+        return CorrectionResult(dv, it, r1, r2, max(r1, r2) <= tolerance)
+    return _cg_torch(pp, b, act, scale, pinv, tolerance, max_iterations)
+
+
+def _cg_torch(pp: PointPairs, b: torch.Tensor, act: torch.Tensor, scale: torch.Tensor,
+              pinv: torch.Tensor, tolerance: float, max_iterations: int) -> CorrectionResult:
+    """The conjugate-gradient loop of :func:`min_norm_correction` as tensor operations (any
+    device; the native ``min_norm_cg``'s reference)."""
+    kk, dev = pp.points, pp.g.device
 
     def apply(y):
         return act * constraints(pp, spread(pp, act * y))

@@ -15,8 +15,11 @@
 #include <torch/extension.h>
 
 #include <cmath>
+#include <algorithm>
 #include <cstdint>
 #include <limits>
+#include <tuple>
+#include <vector>
 
 namespace {
 
@@ -163,10 +166,133 @@ Tensor spread(Tensor offsets, Tensor k, Tensor p, Tensor r, Tensor g, Tensor y, 
   return dv;
 }
 
+// The minimum-norm correction's preconditioned conjugate gradients on the multipliers
+// (correction.min_norm_correction, whose loop this is, step for step): A y = b with
+// A y = act * constraints(spread(act * y)), the preconditioner act * (pinv @ res), stopping when
+// both scaled residuals are under the tolerance, when rz falls under 1e-24 rz0, at a
+// non-positive curvature or after max_iterations. Returns (y (K, 6), iterations, the two
+// residuals). The dot products and norms are summed in a fixed order here (point by point),
+// not torch's: the result is the torch loop's to float64 rounding
+// (tests/test_native_match.py).
+std::tuple<Tensor, int64_t, double, double> min_norm_cg(Tensor offsets, Tensor k, Tensor p,
+                                                         Tensor r, Tensor g, Tensor pinv,
+                                                         Tensor b, Tensor act, Tensor scale,
+                                                         int64_t n, double tolerance,
+                                                         int64_t max_iterations) {
+  check_pairs(offsets, k, p, r, g);
+  check_index(p, n);
+  const int64_t kk = offsets.numel() - 1;
+  for (const Tensor* t : {&pinv, &b, &act, &scale})
+    TORCH_CHECK(t->device().is_cpu() && t->is_contiguous() && t->dtype() == torch::kFloat64,
+                "pinv, b, act, scale: contiguous float64 CPU tensors");
+  TORCH_CHECK(pinv.dim() == 3 && pinv.size(0) == kk && pinv.size(1) == 6 && pinv.size(2) == 6 &&
+                  b.dim() == 2 && b.size(0) == kk && b.size(1) == 6 && act.numel() == kk &&
+                  scale.dim() == 2 && scale.size(0) == kk && scale.size(1) == 6,
+              "min_norm_cg: pinv (K, 6, 6), b and scale (K, 6), act (K)");
+  const int64_t* o = offsets.data_ptr<int64_t>();
+  const int64_t* pp = p.data_ptr<int64_t>();
+  const double* rr = r.data_ptr<double>();
+  const double* gg = g.data_ptr<double>();
+  const double* P = pinv.data_ptr<double>();
+  const double* A = act.data_ptr<double>();
+  const double* S = scale.data_ptr<double>();
+  const int64_t m = 6 * kk;
+  std::vector<double> y(m, 0.0), res(b.data_ptr<double>(), b.data_ptr<double>() + m), z(m),
+      d(m), ad(m), dv(3 * n);
+  auto apply = [&](const std::vector<double>& x, std::vector<double>& out) {
+    std::fill(dv.begin(), dv.end(), 0.0);
+    for (int64_t c = 0; c < kk; ++c) {
+      double lam[3], mu[3];
+      for (int a = 0; a < 3; ++a) {
+        lam[a] = A[c] * x[6 * c + a];
+        mu[a] = A[c] * x[6 * c + 3 + a];
+      }
+      for (int64_t q = o[c]; q < o[c + 1]; ++q) {
+        double cr[3];
+        cross(rr + 3 * q, mu, cr);
+        double* dp = dv.data() + 3 * pp[q];
+        for (int a = 0; a < 3; ++a) dp[a] += gg[q] * (lam[a] + cr[a]);
+      }
+    }
+    for (int64_t c = 0; c < kk; ++c) {
+      double s1[3] = {0, 0, 0}, s2[3] = {0, 0, 0};
+      for (int64_t q = o[c]; q < o[c + 1]; ++q) {
+        const double* u = dv.data() + 3 * pp[q];
+        double cr[3];
+        cross(u, rr + 3 * q, cr);
+        for (int a = 0; a < 3; ++a) {
+          s1[a] += gg[q] * u[a];
+          s2[a] += gg[q] * cr[a];
+        }
+      }
+      for (int a = 0; a < 3; ++a) {
+        out[6 * c + a] = A[c] * s1[a];
+        out[6 * c + 3 + a] = A[c] * s2[a];
+      }
+    }
+  };
+  auto precondition = [&](const std::vector<double>& x, std::vector<double>& out) {
+    for (int64_t c = 0; c < kk; ++c)
+      for (int i = 0; i < 6; ++i) {
+        double acc = 0.0;
+        for (int j = 0; j < 6; ++j) acc += P[(c * 6 + i) * 6 + j] * x[6 * c + j];
+        out[6 * c + i] = A[c] * acc;
+      }
+  };
+  auto dot = [&](const std::vector<double>& u, const std::vector<double>& v) {
+    double acc = 0.0;
+    for (int64_t i = 0; i < m; ++i) acc += u[i] * v[i];
+    return acc;
+  };
+  auto residuals = [&](double& r1, double& r2) {
+    r1 = r2 = 0.0;
+    for (int64_t c = 0; c < kk; ++c) {
+      double e[2];
+      for (int h = 0; h < 2; ++h) {
+        double s2 = 0.0;
+        for (int a = 0; a < 3; ++a) {
+          const double v = res[6 * c + 3 * h + a] / S[6 * c + 3 * h + a];   // S >= 1e-300
+          s2 += v * v;
+        }
+        e[h] = std::sqrt(s2) * A[c];
+      }
+      r1 = (e[0] > r1 || std::isnan(e[0])) ? e[0] : r1;   // NaN kept, as torch's max
+      r2 = (e[1] > r2 || std::isnan(e[1])) ? e[1] : r2;
+    }
+  };
+  precondition(res, z);
+  d = z;
+  double rz = dot(res, z);
+  const double rz0 = rz;
+  double r1, r2;
+  residuals(r1, r2);
+  int64_t it = 0;
+  while (it < max_iterations && std::max(r1, r2) > tolerance && rz > 1e-24 * rz0) {
+    apply(d, ad);
+    const double dad = dot(d, ad);
+    if (!(dad > 0.0)) break;
+    const double alpha = rz / dad;
+    for (int64_t i = 0; i < m; ++i) {
+      y[i] += alpha * d[i];
+      res[i] -= alpha * ad[i];
+    }
+    ++it;
+    residuals(r1, r2);
+    precondition(res, z);
+    const double rz_new = dot(res, z);
+    const double beta = rz_new / rz;
+    for (int64_t i = 0; i < m; ++i) d[i] = z[i] + beta * d[i];
+    rz = rz_new;
+  }
+  Tensor out = torch::from_blob(y.data(), {kk, 6}, torch::kFloat64).clone();
+  return {out, it, r1, r2};
+}
+
 }  // namespace
 
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("sample_sums", &sample_sums);
   m.def("block_sums", &block_sums);
   m.def("spread", &spread);
+  m.def("min_norm_cg", &min_norm_cg);
 }
