@@ -304,9 +304,8 @@ class DfsphParams(IterativeSolverParams):
                                            "iterations at most")
 
 
-def solve_divergence(p: Particles, nb: Neighbours, boundary: Boundary | None, rho: torch.Tensor,
-                     grads: PairGradients, alpha: torch.Tensor, dt: float, eta_v: float,
-                     max_iterations: int, omega: float):
+def solve_divergence(p: Particles, rho: torch.Tensor, grads: PairGradients, alpha: torch.Tensor,
+                     dt: float, eta_v: float, max_iterations: int, omega: float):
     """The divergence-free solver (Bender & Koschier 2017, Alg. 2), relaxed projected
     Jacobi: r = dt Drho/Dt(v), kappa_v <- max(kappa_v + omega alpha r / dt^2, 0),
     v = v_n + dt a_p(kappa_v rho), until mean max(r, 0) / rho0 < eta_v.
@@ -328,10 +327,9 @@ def solve_divergence(p: Particles, nb: Neighbours, boundary: Boundary | None, rh
         k += 1
 
 
-def solve_density(p: Particles, nb: Neighbours, boundary: Boundary | None, rho: torch.Tensor,
-                  grads: PairGradients, alpha: torch.Tensor, dt: float, v_base: torch.Tensor,
-                  a_np: torch.Tensor, eta: float, min_iterations: int, max_iterations: int,
-                  omega: float):
+def solve_density(p: Particles, rho: torch.Tensor, grads: PairGradients, alpha: torch.Tensor,
+                  dt: float, v_base: torch.Tensor, a_np: torch.Tensor, eta: float,
+                  min_iterations: int, max_iterations: int, omega: float):
     """The constant-density solver (Bender & Koschier 2017, Alg. 3, eq. 12), relaxed projected
     Jacobi: r = rho + dt Drho/Dt(v*) - rho0, kappa <- max(kappa + omega alpha r / dt^2, 0),
     v* = v_base + dt a_p(kappa rho) (Adami wall pressure with a_np), until
@@ -379,13 +377,13 @@ class DfsphSolver(Node):
         # 1. divergence-free solver on the velocities the step starts with
         v, kv = p.v, 0
         if params.divergence and p.n:
-            v, kv, before, after = solve_divergence(p, nb, boundary, density, grads, alpha, dt,
+            v, kv, before, after = solve_divergence(p, density, grads, alpha, dt,
                                                     params.eta_v, params.max_divergence_iterations,
                                                     params.omega)
             self.divergence_error = (before[0], after[0])
         self.divergence_iterations = kv
         # 2. non-pressure forces, 3. constant-density solver
-        v, kappa, k, (mean, mx) = solve_density(p, nb, boundary, density, grads, alpha, dt,
+        v, kappa, k, (mean, mx) = solve_density(p, density, grads, alpha, dt,
                                                 v + dt * a_np, a_np, params.eta,
                                                 params.min_iterations, params.max_iterations,
                                                 params.omega)

@@ -251,26 +251,30 @@ Tensor wall_pressure(Tensor offsets, Tensor dxt, Tensor r, Tensor bi, Tensor pre
 }
 
 // The same sums over pairs in any order (the fluid-wall pairs are sorted by fluid particle, not
-// by wall sample): one serial pass in pair order, accumulating into out[bj] as index_add_ does.
+// by wall sample): one serial pass in pair order, accumulating into o[2 b], o[2 b + 1] (zeroed
+// by the caller) as index_add_ does. Shared by wall_pressure_scatter and dfsph_update.
+template <typename T>
+void wall_pressure_sums(int64_t np, const Idx& I, const Idx& B, const Axes<T>& D, const Vec<T>& R,
+                        const Axes<T>& A, const T* P, const Vec<T>& RHO, T hh, T c, T* o) {
+  for (int64_t p = 0; p < np; ++p) {
+    const int64_t f = I.at(0, p), b = B.at(0, p);
+    const T d = clamp_min(hh - R[p] * R[p], T(0));
+    const T w = d * d * d * c;
+    const T head = (A.a0[f] * D.a0[p] + A.a1[f] * D.a1[p] + A.a2[f] * D.a2[p]) * RHO[f];
+    o[2 * b] = o[2 * b] + (P[f] - head) * w;
+    o[2 * b + 1] = o[2 * b + 1] + w;
+  }
+}
+
 Tensor wall_pressure_scatter(Tensor dxt, Tensor r, Tensor bi, Tensor bj, Tensor pres, Tensor rho,
                              Tensor at, int64_t m, double hh_, double c_) {
   return AT_DISPATCH_FLOATING_TYPES(r.scalar_type(), "wall_pressure_scatter", [&] {
     using T = scalar_t;
-    const T hh = hh_, c = c_;
     Axes<T> D(dxt), A(at);
     Vec<T> R(r), P(pres), RHO(rho);
     Idx I(bi, std::min({pres.numel(), rho.numel(), at.size(1)})), B(bj, m);
     Tensor out = torch::zeros({m, 2}, r.options());
-    T* o = out.data_ptr<T>();
-    const int64_t np = r.numel();
-    for (int64_t p = 0; p < np; ++p) {
-      const int64_t f = I.at(0, p), b = B.at(0, p);
-      const T d = clamp_min(hh - R[p] * R[p], T(0));
-      const T w = d * d * d * c;
-      const T head = (A.a0[f] * D.a0[p] + A.a1[f] * D.a1[p] + A.a2[f] * D.a2[p]) * RHO[f];
-      o[2 * b] = o[2 * b] + (P[f] - head) * w;
-      o[2 * b + 1] = o[2 * b + 1] + w;
-    }
+    wall_pressure_sums<T>(r.numel(), I, B, D, R, A, P.d, RHO, hh_, c_, out.data_ptr<T>());
     return out;
   });
 }
@@ -553,7 +557,8 @@ std::vector<Tensor> dfsph_update(Tensor off, Tensor dxt, Tensor s, Tensor j, Ten
     TORCH_CHECK(psi.dim() == 1, "dfsph_update: psi must be (m,)");
     check_floats({&dxt, &bdxt, &bs, &br, &psi}, "dfsph_update");
   }
-  Tensor kap = torch::empty_like(kappa), dpi = torch::empty_like(kappa);
+  Tensor kap = torch::empty_like(kappa), dpi = torch::empty_like(kappa),
+         pres = torch::empty_like(kappa);
   Tensor v = torch::empty({n, 3}, v_base.options());
   AT_DISPATCH_FLOATING_TYPES(kappa.scalar_type(), "dfsph_update", [&] {
     using T = scalar_t;
@@ -561,11 +566,13 @@ std::vector<Tensor> dfsph_update(Tensor off, Tensor dxt, Tensor s, Tensor j, Ten
     Vec<T> KA(kappa), G(gain), RR(r), RHO(rho), S(s);
     T* ko = kap.data_ptr<T>();
     T* po = dpi.data_ptr<T>();
+    T* pr = pres.data_ptr<T>();
     at::parallel_for(0, n, 4096, [&](int64_t k0, int64_t k1) {
       for (int64_t k = k0; k < k1; ++k) {
         const T kk = clamp_min(KA[k] + G[k] * RR[k], T(0));
         ko[k] = kk;
-        po[k] = kk * RHO[k] * kn / (RHO[k] * RHO[k]);
+        pr[k] = kk * RHO[k];
+        po[k] = pr[k] * kn / (RHO[k] * RHO[k]);
       }
     });
     // Adami's wall pressure p_b from the new pressures (p = kappa' rho)
@@ -583,19 +590,11 @@ std::vector<Tensor> dfsph_update(Tensor off, Tensor dxt, Tensor s, Tensor j, Ten
       Axes<T> A(at);
       Vec<T> BR(br);
       Idx BI(bi, n);
-      std::vector<T> num(m, T(0)), den(m, T(0));
-      const int64_t np = br.numel();
-      for (int64_t p = 0; p < np; ++p) {
-        const int64_t f = BI.at(0, p), b = BJ.at(0, p);
-        const T d = clamp_min(hh - BR[p] * BR[p], T(0));
-        const T w = d * d * d * cw;
-        const T head = (A.a0[f] * BD.a0[p] + A.a1[f] * BD.a1[p] + A.a2[f] * BD.a2[p]) * RHO[f];
-        num[b] = num[b] + (ko[f] * RHO[f] - head) * w;
-        den[b] = den[b] + w;
-      }
+      std::vector<T> sums(2 * m, T(0));            // (numerator, weight) per wall sample
+      wall_pressure_sums<T>(br.numel(), BI, BJ, BD, BR, A, pr, RHO, hh, cw, sums.data());
       pb.resize(m);
       for (int64_t b = 0; b < m; ++b)
-        pb[b] = clamp_min(num[b] / clamp_min(den[b], T(1e-30)), T(0));
+        pb[b] = clamp_min(sums[2 * b] / clamp_min(sums[2 * b + 1], T(1e-30)), T(0));
     }
     const Tensor vbc = v_base.contiguous();
     const T* vb = vbc.data_ptr<T>();

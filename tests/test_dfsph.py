@@ -97,7 +97,7 @@ def test_divergence_solver_removes_a_compression():
     grads = PairGradients(p, nb, b)
     alpha = grads.alpha(rho)
     dt = 2e-3
-    v, k, before, after = solve_divergence(p, nb, b, rho, grads, alpha, dt, eta_v=1e-3,
+    v, k, before, after = solve_divergence(p, rho, grads, alpha, dt, eta_v=1e-3,
                                            max_iterations=200, omega=0.5)
     assert 0.5 * 3 * 5.0 * dt < before[0] < 1.1 * 3 * 5.0 * dt  # (the surface is less dense)
     assert 1 <= k < 200 and after[0] < 1e-3
@@ -106,7 +106,7 @@ def test_divergence_solver_removes_a_compression():
     # a projection: the compressive motion is removed, it is not turned into another one
     assert float((v * v).sum()) < 0.5 * float((p.v * p.v).sum())
     # and the iteration is independent of the step (kappa_v scales as 1/dt)
-    v2, k2, _, _ = solve_divergence(p, nb, b, rho, grads, alpha, 4e-3, eta_v=2e-3,
+    v2, k2, _, _ = solve_divergence(p, rho, grads, alpha, 4e-3, eta_v=2e-3,
                                     max_iterations=200, omega=0.5)
     assert k2 == k and torch.allclose(v2, v, rtol=1e-3, atol=1e-5)
 
@@ -117,7 +117,7 @@ def test_divergence_solver_leaves_a_translation_alone():
     nb = neighbours(p, b)
     rho = summation_density(p, nb, b)
     grads = PairGradients(p, nb, b)
-    v, k, before, _ = solve_divergence(p, nb, b, rho, grads, grads.alpha(rho), 2e-3,
+    v, k, before, _ = solve_divergence(p, rho, grads, grads.alpha(rho), 2e-3,
                                        eta_v=1e-3, max_iterations=50, omega=0.5)
     assert before[0] < 1e-6 and k == 0 and torch.equal(v, p.v)
 
@@ -138,7 +138,7 @@ def test_one_density_step_predicts_the_summation_density_it_ends_with():
     alpha = grads.alpha(rho)
     dt = 2e-3
     zero = torch.zeros_like(p.x)
-    v, kappa, k, (mean, mx) = solve_density(p, nb, b, rho, grads, alpha, dt, p.v, zero,
+    v, kappa, k, (mean, mx) = solve_density(p, rho, grads, alpha, dt, p.v, zero,
                                             eta=1e-3, min_iterations=1, max_iterations=300,
                                             omega=0.5)
     assert k < 300 and mean < 1e-3 and mx >= mean
@@ -187,7 +187,7 @@ def test_relaxation_makes_the_jacobi_iteration_converge():
     grads = PairGradients(p, nb, b)
     alpha = grads.alpha(rho)
     zero = torch.zeros_like(p.x)
-    results = {om: solve_density(p, nb, b, rho, grads, alpha, 2e-3, p.v, zero, eta=1e-4,
+    results = {om: solve_density(p, rho, grads, alpha, 2e-3, p.v, zero, eta=1e-4,
                                  min_iterations=1, max_iterations=100, omega=om)
                for om in (0.5, 1.0)}
     _, _, k, (mean, _) = results[0.5]

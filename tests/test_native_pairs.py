@@ -307,8 +307,8 @@ def dfsph_solves(p, b, nb):
     grads = dfsph.PairGradients(p, nb, b)
     alpha = grads.alpha(rho)
     g = torch.tensor([0.0, -9.81, 0.0], dtype=p.x.dtype).expand(p.n, 3)
-    v, kv, _, _ = dfsph.solve_divergence(p, nb, b, rho, grads, alpha, 2e-3, 1e-4, 20, 0.5)
-    v, kappa, k, err = dfsph.solve_density(p, nb, b, rho, grads, alpha, 2e-3, v + 2e-3 * g, g,
+    v, kv, _, _ = dfsph.solve_divergence(p, rho, grads, alpha, 2e-3, 1e-4, 20, 0.5)
+    v, kappa, k, err = dfsph.solve_density(p, rho, grads, alpha, 2e-3, v + 2e-3 * g, g,
                                            1e-4, 2, 20, 0.5)
     return grads.density_rate(p.v), v, kappa, (kv, k, err)
 

@@ -65,6 +65,32 @@ inline void cross(const double* a, const double* b, double* out) {
   out[2] = a[0] * b[1] - a[1] * b[0];
 }
 
+// One pair's terms of the samples' moments: m1 += w v, m2 += w cross(v, r) (sampling.moments)
+inline void add_moments(double w, const double* v, const double* r, double* m1, double* m2) {
+  double c[3];
+  cross(v, r, c);
+  for (int a = 0; a < 3; ++a) {
+    m1[a] += w * v[a];
+    m2[a] += w * c[a];
+  }
+}
+
+// dv (N, 3, zeroed) += sum_k g_kp (lambda_k + cross(r_kp, mu_k)) in pair order, y (K, 6) the
+// rows (lambda, mu) (correction.spread)
+void spread_into(int64_t kk, const int64_t* o, const int64_t* pp, const double* rr,
+                 const double* gg, const double* y, double* dv) {
+  for (int64_t k = 0; k < kk; ++k) {
+    const double* lam = y + 6 * k;
+    const double* mu = lam + 3;
+    for (int64_t q = o[k]; q < o[k + 1]; ++q) {
+      double c[3];
+      cross(rr + 3 * q, mu, c);
+      double* dp = dv + 3 * pp[q];
+      for (int a = 0; a < 3; ++a) dp[a] += gg[q] * (lam[a] + c[a]);
+    }
+  }
+}
+
 // per point: sum_g, max_g (at least 0), sum g v (3), sum g cross(v, r) (3), sum g r (3):
 // (K, 11), v gathered as float64 (sampling.sample and sampling.moments)
 template <typename scalar_t>
@@ -86,15 +112,10 @@ Tensor sample_sums_impl(const Tensor& offsets, const Tensor& p, const Tensor& r,
       const double gv[3] = {static_cast<double>(vv[3 * pp[q]]),
                             static_cast<double>(vv[3 * pp[q] + 1]),
                             static_cast<double>(vv[3 * pp[q] + 2])};
-      double c[3];
-      cross(gv, rq, c);
       s[0] += w;
       s[1] = (w > s[1] || std::isnan(w)) ? w : s[1];   // NaN kept, as amax keeps it
-      for (int a = 0; a < 3; ++a) {
-        s[2 + a] += w * gv[a];
-        s[5 + a] += w * c[a];
-        s[8 + a] += w * rq[a];
-      }
+      add_moments(w, gv, rq, s + 2, s + 5);
+      for (int a = 0; a < 3; ++a) s[8 + a] += w * rq[a];
     }
   }
   return out;
@@ -146,23 +167,9 @@ Tensor spread(Tensor offsets, Tensor k, Tensor p, Tensor r, Tensor g, Tensor y, 
               "y: contiguous float64 (K, 6)");
   check_index(p, n);
   auto dv = torch::zeros({n, 3}, r.options());
-  const int64_t kk = offsets.numel() - 1;
-  const int64_t* o = offsets.data_ptr<int64_t>();
-  const int64_t* pp = p.data_ptr<int64_t>();
-  const double* rr = r.data_ptr<double>();
-  const double* gg = g.data_ptr<double>();
-  const double* yy = y.data_ptr<double>();
-  double* d = dv.data_ptr<double>();
-  for (int64_t k = 0; k < kk; ++k) {
-    const double* lam = yy + 6 * k;
-    const double* mu = lam + 3;
-    for (int64_t q = o[k]; q < o[k + 1]; ++q) {
-      double c[3];
-      cross(rr + 3 * q, mu, c);
-      double* dp = d + 3 * pp[q];
-      for (int a = 0; a < 3; ++a) dp[a] += gg[q] * (lam[a] + c[a]);
-    }
-  }
+  spread_into(offsets.numel() - 1, offsets.data_ptr<int64_t>(), p.data_ptr<int64_t>(),
+              r.data_ptr<double>(), g.data_ptr<double>(), y.data_ptr<double>(),
+              dv.data_ptr<double>());
   return dv;
 }
 
@@ -199,32 +206,15 @@ std::tuple<Tensor, int64_t, double, double> min_norm_cg(Tensor offsets, Tensor k
   const int64_t m = 6 * kk;
   std::vector<double> y(m, 0.0), res(b.data_ptr<double>(), b.data_ptr<double>() + m), z(m),
       d(m), ad(m), dv(3 * n);
+  std::vector<double> ya(m);
   auto apply = [&](const std::vector<double>& x, std::vector<double>& out) {
+    for (int64_t i = 0; i < m; ++i) ya[i] = A[i / 6] * x[i];
     std::fill(dv.begin(), dv.end(), 0.0);
-    for (int64_t c = 0; c < kk; ++c) {
-      double lam[3], mu[3];
-      for (int a = 0; a < 3; ++a) {
-        lam[a] = A[c] * x[6 * c + a];
-        mu[a] = A[c] * x[6 * c + 3 + a];
-      }
-      for (int64_t q = o[c]; q < o[c + 1]; ++q) {
-        double cr[3];
-        cross(rr + 3 * q, mu, cr);
-        double* dp = dv.data() + 3 * pp[q];
-        for (int a = 0; a < 3; ++a) dp[a] += gg[q] * (lam[a] + cr[a]);
-      }
-    }
+    spread_into(kk, o, pp, rr, gg, ya.data(), dv.data());
     for (int64_t c = 0; c < kk; ++c) {
       double s1[3] = {0, 0, 0}, s2[3] = {0, 0, 0};
-      for (int64_t q = o[c]; q < o[c + 1]; ++q) {
-        const double* u = dv.data() + 3 * pp[q];
-        double cr[3];
-        cross(u, rr + 3 * q, cr);
-        for (int a = 0; a < 3; ++a) {
-          s1[a] += gg[q] * u[a];
-          s2[a] += gg[q] * cr[a];
-        }
-      }
+      for (int64_t q = o[c]; q < o[c + 1]; ++q)
+        add_moments(gg[q], dv.data() + 3 * pp[q], rr + 3 * q, s1, s2);
       for (int a = 0; a < 3; ++a) {
         out[6 * c + a] = A[c] * s1[a];
         out[6 * c + 3 + a] = A[c] * s2[a];
