@@ -19,6 +19,15 @@ current positions, so the pairs within h and their geometry are exactly those of
 step; the extra pairs (h <= r < h (1 + skin)) contribute exact zeros to every sum, because every
 kernel here vanishes for r >= h (nodes/kernels.py). ``skin = 0`` searches every step.
 
+The skin pays where steps are short against the motion (WCSPH: its acoustic step moves a
+particle a small fraction of h, and a list lasts several steps). The incompressible solvers'
+CFL steps move the fastest particle lambda d = 0.4 spacings = 0.2 h a step, four times the
+rebuild distance of a 0.1 h skin, so their lists are rebuilt nearly every step and the skin's
+extra pairs (1.33x at 0.1 h) are paid in every iteration of the pressure solve: their shipped
+graphs set ``skin`` 0 (measured in docs/benchmarks.md: DFSPH and PCISPH steps 1.2-1.7x faster,
+DFSPH's results bit for bit the same, since its sums gain only exact zeros; PCISPH's predicted
+densities see the pairs within h at the step's start, as in Solenthaler & Pajarola's paper).
+
 The list is a value, ``nodes.types.NeighbourList`` (JAX-MD's ``NeighborList`` is the model),
 carried from step to step as declared graph state: the node reads the last step's list on its
 optional ``verlet`` input and returns this step's on its ``verlet`` output, wired as::
@@ -61,7 +70,8 @@ class NeighbourParams(NodeParams):
     skin: float = Field(0.1, ge=0.0, le=1.0, description="Verlet skin as a fraction of the "
                         "kernel support h: pairs are searched within h (1 + skin) and the list "
                         "is reused until some particle has moved skin h / 2 (exact); 0 = "
-                        "search every step")
+                        "search every step (best for DFSPH and PCISPH, whose CFL steps outrun "
+                        "a skin)")
 
 
 class NeighbourSearch(Node):

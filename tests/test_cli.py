@@ -18,7 +18,7 @@ def sphgraph(*args, cwd=ROOT):
 
 @pytest.mark.parametrize("graph,topics", [
     ("dam_break", {"/particles", "/metrics/front"}),
-    ("splash", {"/particles"}),
+    ("splash", {"/particles", "/solver/stats"}),   # DFSPH logs its iterations
 ])
 def test_run_writes_mcap_with_particles_and_metadata(graph, topics, tmp_path):
     out = tmp_path / graph

@@ -203,11 +203,13 @@ def test_sigkill_mid_run_leaves_a_readable_file(tmp_path):
     got, report = _recovered(path)
     assert not report.complete
     assert len(got) >= seen > 0
-    times = [t for _, t, _ in got]
-    assert times == sorted(times) and times[0] == 0
+    assert [t for _, t, _ in got] == sorted(t for _, t, _ in got)
+    frames = [(t, d) for topic, t, d in got if topic == "/particles"]  # and /solver/stats
+    times = [t for t, _ in frames]
+    assert times[0] == 0
     # every recovered frame decodes to the full particle count, frames 1 ms apart
     from sphgraph.nodes.schemas import decode_pointcloud
-    counts = {len(decode_pointcloud(json.loads(d))["x"]) for _, _, d in got}
+    counts = {len(decode_pointcloud(json.loads(d))["x"]) for _, d in frames}
     assert len(counts) == 1 and counts.pop() > 1000
     assert np.allclose(np.diff(times), 1e6, atol=2)
     meta = read_metadata(path)["sphgraph"]

@@ -56,9 +56,10 @@ def test_demo_applies_sets_to_every_run_that_has_the_node(tmp_path):
         assert nodes["viscosity"]["params"]["nu"] == 6e-4
         if "match" in nodes:
             assert ("position_time" in nodes["match"]["params"]) == (d == "hr_guided")
-    # the preview runs one recorder interval longer, so its keyframes cover the HR runs' end
+    # the preview runs one recorder interval longer (the longer of its keyframes', 60 a
+    # second, and its guide frames', 100), so both cover the HR runs' end
     lr_end = float(open_log(out / "lr" / "run.mcap").metadata["sphgraph"]["end_time"])
-    assert lr_end == pytest.approx(0.02 + 1 / 100)
+    assert lr_end == pytest.approx(0.02 + 1 / 60)
     saved = json.loads((out / "compare.json").read_text())
     assert saved["runs"]["hr_guided"]["detail"]["kinetic_energy"] > 0
     assert (out / "side_by_side.png").stat().st_size > 0

@@ -15,6 +15,7 @@ from sphgraph.nodes.control.guide_solve import guide_correction
 from sphgraph.nodes.dfsph import density_rate
 from sphgraph.runtime.cli import main
 from sphgraph.runtime.compare import read_frames
+from sphgraph.runtime.demo import record_margin
 from sphgraph.runtime.mcap_read import recover_messages
 from sphgraph.runtime.session import run_graph
 from tests.conftest import ROOT
@@ -230,8 +231,10 @@ def splash_preview(tmp_path, until, **record):
         if n["id"] == "record":
             n["params"].update(record)
     out = tmp_path / "lr"
-    # a little longer than the HR runs: keyframes are recorded at 240 per second
-    run_graph(graph_from_dict(g, "preview"), out=out, until=until + 0.005, progress=False)
+    graph = graph_from_dict(g, "preview")
+    # one recorder interval longer than the HR runs (as the demo runs it): keyframes and guide
+    # frames then cover their end
+    run_graph(graph, out=out, until=until + record_margin(graph), progress=False)
     return out / "run.mcap"
 
 
@@ -302,8 +305,9 @@ def test_every_solver_runs_the_guided_graph_stably(tmp_path, impact_preview, sol
     path = impact_preview
     g = resolved(GRAPHS / "splash_guided.json")
     for n in g["nodes"]:
-        if n["id"] == "solver" and solver != "solver.wcsph":
-            n["type"], n["params"] = solver, {}
+        if n["id"] == "solver":
+            n["type"], n["params"] = solver, ({"sound_speed": 20.0} if solver == "solver.wcsph"
+                                              else {})
         if n["id"] == "match":
             n["params"].update(keyframes=str(path), position_time=0.03, velocity_time=0.01)
     out = tmp_path / solver

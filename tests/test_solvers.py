@@ -12,10 +12,10 @@ from sphgraph.runtime.session import default_registry, prepare, run_graph
 from tests.helpers import ctx, fluid_box, neighbours, resolved, tank
 
 G = 9.81
-SWAPPED = {  # swapped graph -> (its WCSPH twin, solver type)
-    "dam_break_pcisph.json": ("dam_break.json", "solver.pcisph"),
-    "splash_pcisph.json": ("splash.json", "solver.pcisph"),
-    "dam_break_dfsph.json": ("dam_break.json", "solver.dfsph"),
+SWAPPED = {  # swapped graph -> (its twin, its twin's solver, solver type)
+    "dam_break_pcisph.json": ("dam_break.json", "solver.wcsph", "solver.pcisph"),
+    "splash_pcisph.json": ("splash.json", "solver.dfsph", "solver.pcisph"),
+    "dam_break_dfsph.json": ("dam_break.json", "solver.wcsph", "solver.dfsph"),
 }
 INCOMPRESSIBLE = ["solver.pcisph", "solver.dfsph"]
 # the hydrostatic run takes the incompressible solver's larger step (its own parameter, the only
@@ -118,13 +118,20 @@ def test_swapped_dam_break_keeps_every_particle_in_the_tank(graphs_dir, tmp_path
 
 @pytest.mark.parametrize("name", sorted(SWAPPED))
 def test_swapped_graph_differs_from_its_twin_only_in_the_solver_node(graphs_dir, name):
-    twin, solver_type = SWAPPED[name]
+    twin, twin_type, solver_type = SWAPPED[name]
     a, b = resolved(graphs_dir / name), resolved(graphs_dir / twin)
     sa = next(n for n in a["nodes"] if n["id"] == "solver")
     sb = next(n for n in b["nodes"] if n["id"] == "solver")
-    assert sa["type"] == solver_type and sb["type"] == "solver.wcsph"
+    assert sa["type"] == solver_type and sb["type"] == twin_type
+    # the incompressible solvers' graphs search without a Verlet skin (their CFL steps outrun
+    # it); a WCSPH twin keeps the node's default
+    na = next(n for n in a["nodes"] if n["id"] == "neighbours")
+    nb = next(n for n in b["nodes"] if n["id"] == "neighbours")
+    assert na["params"]["skin"] == 0.0
+    assert nb["params"].get("skin", 0.1) == (0.1 if twin_type == "solver.wcsph" else 0.0)
     for g in (a, b):
-        g["nodes"] = [n if n["id"] != "solver" else None for n in g["nodes"]]
+        g["nodes"] = [n if n["id"] not in ("solver", "neighbours") else None
+                      for n in g["nodes"]]
         g.pop("description")      # the prose says which solver
     assert a == b
     prepare(graphs_dir / name)   # and it validates

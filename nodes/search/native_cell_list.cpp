@@ -398,7 +398,7 @@ std::tuple<at::Tensor, at::Tensor, int64_t> search(const at::Tensor& query_t,
       return (g.cell(p[g.az], g.az) * ny + g.cell(p[g.ay], g.ay)) * nx + g.cell(p[g.mj], g.mj);
     };
     const int64_t nk = static_cast<int64_t>(kept.size());
-    if (g.dense && 4 * nk >= static_cast<int64_t>(table.start.size())) {   // counting sort
+    if (g.dense && 16 * nk >= static_cast<int64_t>(table.start.size())) {   // counting sort
       std::vector<index_t> next(table.start.size(), 0);
       std::vector<int64_t> key(nk);
       for (int64_t k = 0; k < nk; ++k) {
