@@ -19,14 +19,16 @@ current positions, so the pairs within h and their geometry are exactly those of
 step; the extra pairs (h <= r < h (1 + skin)) contribute exact zeros to every sum, because every
 kernel here vanishes for r >= h (nodes/kernels.py). ``skin = 0`` searches every step.
 
-The skin pays where steps are short against the motion (WCSPH: its acoustic step moves a
-particle a small fraction of h, and a list lasts several steps). The incompressible solvers'
-CFL steps move the fastest particle lambda d = 0.4 spacings = 0.2 h a step, four times the
-rebuild distance of a 0.1 h skin, so their lists are rebuilt nearly every step and the skin's
-extra pairs (1.33x at 0.1 h) are paid in every iteration of the pressure solve: their shipped
-graphs set ``skin`` 0 (measured in docs/benchmarks.md: DFSPH and PCISPH steps 1.2-1.7x faster,
-DFSPH's results bit for bit the same, since its sums gain only exact zeros; PCISPH's predicted
-densities see the pairs within h at the step's start, as in Solenthaler & Pajarola's paper).
+The skin pays where a particle moves a small fraction of h per step, so a list lasts several
+steps: WCSPH's acoustic steps, and the incompressible solvers' steps while the flow is slow (a
+dam break's first 0.1 s from rest: DFSPH and PCISPH 1.05-1.3x slower without it). In a fast
+flow their CFL steps move the fastest particle lambda d = 0.4 spacings = 0.2 h a step, four
+times the rebuild distance of a 0.1 h skin: the list is rebuilt nearly every step and its extra
+pairs (1.33x at 0.1 h) are paid in every iteration of the pressure solve. The splash family and
+the obstacle dam break, all impact and surge, set ``skin`` 0 (DFSPH 1.2-1.5x faster a step;
+docs/benchmarks.md). DFSPH's results are the same bit for bit at any skin (its sums gain only
+exact zeros); PCISPH's are not (its predicted densities see the extra pairs that come within h
+at the predicted positions).
 
 The list is a value, ``nodes.types.NeighbourList`` (JAX-MD's ``NeighborList`` is the model),
 carried from step to step as declared graph state: the node reads the last step's list on its
@@ -70,8 +72,8 @@ class NeighbourParams(NodeParams):
     skin: float = Field(0.1, ge=0.0, le=1.0, description="Verlet skin as a fraction of the "
                         "kernel support h: pairs are searched within h (1 + skin) and the list "
                         "is reused until some particle has moved skin h / 2 (exact); 0 = "
-                        "search every step (best for DFSPH and PCISPH, whose CFL steps outrun "
-                        "a skin)")
+                        "search every step (faster for DFSPH and PCISPH in fast flows, whose "
+                        "CFL steps outrun a skin)")
 
 
 class NeighbourSearch(Node):

@@ -123,15 +123,8 @@ def test_swapped_graph_differs_from_its_twin_only_in_the_solver_node(graphs_dir,
     sa = next(n for n in a["nodes"] if n["id"] == "solver")
     sb = next(n for n in b["nodes"] if n["id"] == "solver")
     assert sa["type"] == solver_type and sb["type"] == twin_type
-    # the incompressible solvers' graphs search without a Verlet skin (their CFL steps outrun
-    # it); a WCSPH twin keeps the node's default
-    na = next(n for n in a["nodes"] if n["id"] == "neighbours")
-    nb = next(n for n in b["nodes"] if n["id"] == "neighbours")
-    assert na["params"]["skin"] == 0.0
-    assert nb["params"].get("skin", 0.1) == (0.1 if twin_type == "solver.wcsph" else 0.0)
     for g in (a, b):
-        g["nodes"] = [n if n["id"] not in ("solver", "neighbours") else None
-                      for n in g["nodes"]]
+        g["nodes"] = [n if n["id"] != "solver" else None for n in g["nodes"]]
         g.pop("description")      # the prose says which solver
     assert a == b
     prepare(graphs_dir / name)   # and it validates
