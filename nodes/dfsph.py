@@ -255,8 +255,18 @@ class PairGradients:
         return d
 
     def alpha(self, rho: torch.Tensor) -> torch.Tensor:
+        """alpha_i (eq. 11). On the CPU one native call (``native_pairs.cpp``, ``dfsph_alpha``:
+        the spiky factors, the row sums and the quotient of this composition, bit for bit)."""
         p, nb, n, h = self.p, self.nb, self.p.n, self.p.support
         kn = spiky_gradient_normalisation(p.spacing, h)   # as in the pressure force
+        floor = ALPHA_FLOOR * prototype_denominator(p.spacing, p.support, p.mass)
+        fused = self._fused(rho)
+        if fused is not None:
+            _, c, eps = native_pairs.SCALES[SPIKY_GRAD.native](h)
+            woff, bdx, cb = self._wall_args()[:3]
+            br, psi = (nb.br, self.psi) if self.walls else (nb.r[:0], nb.r[:0])
+            return fused.dfsph_alpha(nb.rows.offsets, self.dx, nb.r, self.cp, woff, bdx, br, cb,
+                                     psi, rho, h, c, eps, p.mass * kn, kn, floor)
         cs = pair_scale(SPIKY_GRAD, nb.r, h, p.mass * kn)   # m grad'W_ij = cs dx_ij
         # per row: sum m gradW (3), sum m grad'W (3), sum m^2 gradW . grad'W
         s = blocked_sum(nb.rows, n, ALPHA_SUMS, (nb.dx.t(), self.cp, cs, nb.r), (), 7)
@@ -268,7 +278,6 @@ class PairGradients:
             sp = [a + w[:, k] for k, a in enumerate(sp)]
             ss = [a + w[:, 3 + k] for k, a in enumerate(ss)]
         den = sp[0] * ss[0] + sp[1] * ss[1] + sp[2] * ss[2] + diag
-        floor = ALPHA_FLOOR * prototype_denominator(p.spacing, p.support, p.mass)
         return rho / den.clamp_min(floor)
 
 

@@ -395,6 +395,16 @@ Tensor alpha_sums(Tensor offsets, Tensor dxt, Tensor c1, Tensor c2, Tensor r) {
 // `factor *` that, when has_factor): rule 0, kernels.poly6_grad_scale: c d d, d = max(h^2 - r^2,
 // 0); rule 1, kernels.spiky_grad_scale: c q q / max(r, eps); rule 2, forces._spiky:
 // q q c / max(r, eps), q = max(h - r, 0).
+template <typename T>
+inline T scale_of(int64_t rule, T x, T h, T hh, T c, T eps) {
+  if (rule == 0) {
+    const T d = clamp_min(hh - x * x, T(0));
+    return c * d * d;
+  }
+  const T q = clamp_min(h - x, T(0));
+  return rule == 1 ? c * q * q / clamp_min(x, eps) : q * q * c / clamp_min(x, eps);
+}
+
 Tensor pair_scale(Tensor r, int64_t rule, double h_, double c_, double eps_, bool has_factor,
                   double factor_) {
   TORCH_CHECK(r.dim() == 1 && rule >= 0 && rule <= 2, "pair_scale: (P,) distances, rule 0-2");
@@ -407,15 +417,7 @@ Tensor pair_scale(Tensor r, int64_t rule, double h_, double c_, double eps_, boo
     T* o = out.data_ptr<T>();
     at::parallel_for(0, rc.numel(), 4096, [&](int64_t p0, int64_t p1) {
       for (int64_t p = p0; p < p1; ++p) {
-        const T x = R[p];
-        T s;
-        if (rule == 0) {
-          const T d = clamp_min(hh - x * x, T(0));
-          s = c * d * d;
-        } else {
-          const T q = clamp_min(h - x, T(0));
-          s = rule == 1 ? c * q * q / clamp_min(x, eps) : q * q * c / clamp_min(x, eps);
-        }
+        const T s = scale_of(rule, R[p], h, hh, c, eps);
         o[p] = has_factor ? f * s : s;
       }
     });
@@ -624,6 +626,60 @@ std::vector<Tensor> dfsph_update(Tensor off, Tensor dxt, Tensor s, Tensor j, Ten
   return {v, kap};
 }
 
+// dfsph_alpha: DFSPH's factor alpha_i = rho_i / max(|sum_j cp dx + sum_b cb dx| . |sum_j cs dx
+// + sum_b cbs dx| + sum_j cp cs r^2, floor) (Bender & Koschier 2017, eq. 11; nodes/dfsph.py,
+// PairGradients.alpha, which this is operation by operation): cp, cb the poly6 gradient
+// factors of the step, cs = (m kn) spiky(r) and cbs = (psi kn) spiky(r_b) (`c`, `eps`: the
+// spiky rule's constants), the row sums in pair order, the wall sums added per component and
+// the wall pairs' diagonal term left out, as the composition does.
+Tensor dfsph_alpha(Tensor off, Tensor dxt, Tensor r, Tensor cp, Tensor woff, Tensor bdxt,
+                   Tensor br, Tensor cb, Tensor psi, Tensor rho, double h_, double c_,
+                   double eps_, double mkn_, double kn_, double floor_) {
+  const bool walls = woff.numel() > 0;
+  const int64_t n = rho.numel();
+  check_rows(off, n, {&dxt, &r, &cp}, "dfsph_alpha");
+  check_floats({&dxt, &r, &cp, &rho}, "dfsph_alpha");
+  if (walls) {
+    check_rows(woff, n, {&bdxt, &br, &cb, &psi}, "dfsph_alpha (walls)");
+    check_floats({&dxt, &bdxt, &br, &cb, &psi}, "dfsph_alpha");
+  }
+  Tensor out = torch::empty_like(rho);
+  AT_DISPATCH_FLOATING_TYPES(rho.scalar_type(), "dfsph_alpha", [&] {
+    using T = scalar_t;
+    const T h = h_, hh = h_ * h_, c = c_, eps = eps_, mkn = mkn_, kn = kn_, fl = floor_;
+    Axes<T> D(dxt), BD(walls ? bdxt : dxt);
+    Vec<T> R(r), CP(cp), BR(walls ? br : r), CB(walls ? cb : cp), PSI(walls ? psi : r),
+        RHO(rho);
+    const int64_t* o = off.data_ptr<int64_t>();
+    const int64_t* wo = walls ? woff.data_ptr<int64_t>() : nullptr;
+    T* a = out.data_ptr<T>();
+    at::parallel_for(0, n, GRAIN, [&](int64_t k0, int64_t k1) {
+      for (int64_t k = k0; k < k1; ++k) {
+        T f[7] = {T(0), T(0), T(0), T(0), T(0), T(0), T(0)};
+        for (int64_t p = o[k]; p < o[k + 1]; ++p) {
+          const T x = CP[p], y = mkn * scale_of(int64_t(1), R[p], h, hh, c, eps);
+          f[0] = f[0] + D.a0[p] * x; f[1] = f[1] + D.a1[p] * x; f[2] = f[2] + D.a2[p] * x;
+          f[3] = f[3] + D.a0[p] * y; f[4] = f[4] + D.a1[p] * y; f[5] = f[5] + D.a2[p] * y;
+          f[6] = f[6] + x * y * R[p] * R[p];
+        }
+        if (walls) {
+          T w[6] = {T(0), T(0), T(0), T(0), T(0), T(0)};
+          for (int64_t p = wo[k]; p < wo[k + 1]; ++p) {
+            const T x = CB[p], y = PSI[p] * kn * scale_of(int64_t(1), BR[p], h, hh, c, eps);
+            w[0] = w[0] + BD.a0[p] * x; w[1] = w[1] + BD.a1[p] * x;
+            w[2] = w[2] + BD.a2[p] * x; w[3] = w[3] + BD.a0[p] * y;
+            w[4] = w[4] + BD.a1[p] * y; w[5] = w[5] + BD.a2[p] * y;
+          }
+          for (int q = 0; q < 6; ++q) f[q] = f[q] + w[q];
+        }
+        const T den = f[0] * f[3] + f[1] * f[4] + f[2] * f[5] + f[6];
+        a[k] = RHO[k] / clamp_min(den, fl);
+      }
+    });
+  });
+  return out;
+}
+
 }  // namespace
 
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
@@ -643,4 +699,5 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("geometry", &geometry);
   m.def("dfsph_residual", &dfsph_residual);
   m.def("dfsph_update", &dfsph_update);
+  m.def("dfsph_alpha", &dfsph_alpha);
 }

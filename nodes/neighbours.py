@@ -24,11 +24,15 @@ steps: WCSPH's acoustic steps, and the incompressible solvers' steps while the f
 dam break's first 0.1 s from rest: DFSPH and PCISPH 1.05-1.3x slower without it). In a fast
 flow their CFL steps move the fastest particle lambda d = 0.4 spacings = 0.2 h a step, four
 times the rebuild distance of a 0.1 h skin: the list is rebuilt nearly every step and its extra
-pairs (1.33x at 0.1 h) are paid in every iteration of the pressure solve. The splash family and
-the obstacle dam break, all impact and surge, set ``skin`` 0 (DFSPH 1.2-1.5x faster a step;
-docs/benchmarks.md). DFSPH's results are the same bit for bit at any skin (its sums gain only
-exact zeros); PCISPH's are not (its predicted densities see the extra pairs that come within h
-at the predicted positions).
+pairs (1.33x at 0.1 h) are paid in every iteration of the pressure solve (1.2-1.7x slower
+steps). So the skin adapts (``adaptive``, on by default): at each search the node takes the
+largest distance a particle moved per step under the last list (its displacement over its
+steps; the positions of a search are kept even without the skin) and searches with the skin
+only if a list would then last ``MIN_STEPS`` steps, else within h alone, for one step
+(:func:`skin_to_use`). The choice follows the positions alone, so a run is as deterministic
+as before. DFSPH's and WCSPH's results are the same bit for bit at any skin (their sums gain
+only exact zeros); PCISPH's are not (its predicted densities see the extra pairs that come
+within h at the predicted positions).
 
 The list is a value, ``nodes.types.NeighbourList`` (JAX-MD's ``NeighborList`` is the model),
 carried from step to step as declared graph state: the node reads the last step's list on its
@@ -72,8 +76,10 @@ class NeighbourParams(NodeParams):
     skin: float = Field(0.1, ge=0.0, le=1.0, description="Verlet skin as a fraction of the "
                         "kernel support h: pairs are searched within h (1 + skin) and the list "
                         "is reused until some particle has moved skin h / 2 (exact); 0 = "
-                        "search every step (faster for DFSPH and PCISPH in fast flows, whose "
-                        "CFL steps outrun a skin)")
+                        "search every step")
+    adaptive: bool = Field(True, description="search within h alone while the flow outruns "
+                           "the skin (the last list's motion per step says a list with the "
+                           "skin would not last 2 steps), with the skin again once it would")
 
 
 class NeighbourSearch(Node):
@@ -97,16 +103,22 @@ class NeighbourSearch(Node):
             self.setup(ctx)
         h = particles.support
         skin = self.params.skin * h
-        if verlet is not None and verlet.holds(particles, boundary, skin):
-            nl = verlet.reused()
+        use = skin
+        moved = None
+        if verlet is not None and skin > 0 and verlet.comparable(particles, boundary):
+            moved = verlet.displacement(particles)
+        if moved is not None and verlet.skin == skin > 0 and moved[0] < 0.5 * skin - moved[1]:
+            nl = verlet.reused()                    # every pair within h is still in it
         else:
             if verlet is None and skin > 0 and ctx.step == 1 and ctx.phase == "step":
                 ctx.warn(self.id, "the Verlet list is not carried from step to step, so it is "
                          "searched every step: wire state.verlet -> this node's 'verlet' input "
                          f"and {{\"verlet\": {{\"next\": \"{self.id}.verlet\"}}}} under state")
-            nl = self._search(particles, boundary, skin, verlet)
+            if moved is not None and self.params.adaptive:
+                use = skin_to_use(skin, moved[0] / (verlet.age + 1))
+            nl = self._search(particles, boundary, use, verlet, keep_x=skin > 0)
         nb = with_geometry(particles.x, boundary, nl.rows, nl.j, nl.wall_rows, nl.bj, h,
-                           cutoff=h + skin)
+                           cutoff=h + nl.skin)
         return {"neighbours": nb, "verlet": nl}
 
     def _resolve(self, ctx, device: torch.device) -> str:
@@ -122,9 +134,10 @@ class NeighbourSearch(Node):
         return backend
 
     def _search(self, particles: Particles, boundary: Boundary | None, skin: float,
-                last: NeighbourList | None) -> NeighbourList:
+                last: NeighbourList | None, keep_x: bool = True) -> NeighbourList:
         """A new list within h + skin; the wall index of ``last`` serves again for the same
-        boundary and radius."""
+        boundary and radius. ``keep_x``: keep the positions of the search (to tell at the next
+        step how far the particles moved) even at skin 0."""
         params, x, backend = self.params, particles.x, self.backend
         radius = particles.support + skin
         walls = None
@@ -147,7 +160,7 @@ class NeighbourSearch(Node):
             raise NodeError(self.id, str(e)) from None
         return NeighbourList(
             rows=Rows(i, particles.n), j=j, wall_rows=Rows(bi, particles.n), bj=bj,
-            reference_x=x.clone() if skin > 0 else None, ids=particles.ids,
+            reference_x=x.clone() if skin > 0 or keep_x else None, ids=particles.ids,
             support=particles.support, skin=skin, boundary=boundary, walls=walls,
             builds=1 if last is None else last.builds + 1,
             reuses=0 if last is None else last.reuses)
@@ -162,6 +175,20 @@ class NeighbourSearch(Node):
                 and last.walls.radius == radius:
             return last.walls
         return build_index(boundary.x, radius)
+
+
+MIN_STEPS = 2   # a list searched with the skin must be expected to last this many steps
+                # (to be reused at least once): it costs (1 + skin)^3 the pairs in every pair
+                # pass of every step it serves, and an incompressible solver makes many
+                # (docs/benchmarks.md: at 0.2 h a step a 0.1 h skin made DFSPH and PCISPH
+                # steps 1.2-1.7x slower)
+
+
+def skin_to_use(skin: float, motion: float) -> float:
+    """The skin of the next search [m]: ``skin`` when the largest distance a particle moved in
+    one step (``motion``, the last list's mean over its steps) lets a list last ``MIN_STEPS``
+    steps (it is rebuilt at skin / 2), else 0 (a search within h, for one step)."""
+    return skin if MIN_STEPS * motion <= 0.5 * skin else 0.0
 
 
 def with_geometry(x: torch.Tensor, boundary: Boundary | None, rows: Rows, j, wall_rows: Rows, bj,

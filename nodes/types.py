@@ -154,7 +154,7 @@ class NeighbourList:
     j: torch.Tensor
     wall_rows: Rows                  # fluid-wall pairs: receiving fluid index, sorted
     bj: torch.Tensor
-    reference_x: torch.Tensor | None  # (N, 3) positions at the search (None: skin 0)
+    reference_x: torch.Tensor | None  # (N, 3) positions at the search (None: not kept)
     ids: torch.Tensor
     support: float                   # kernel support h [m]
     skin: float                      # [m]
@@ -163,36 +163,47 @@ class NeighbourList:
     rebuilt: bool = True
     builds: int = 1
     reuses: int = 0
+    age: int = 0                     # steps this list was reused since its own search
 
     @property
     def cutoff(self) -> float:
         return self.support + self.skin
 
-    def holds(self, p: Particles, boundary: Boundary | None, skin: float) -> bool:
-        """Whether the list still holds every pair within the support of ``p``: the same
-        particles (count, ids, device, dtype), support, skin and boundary, and no particle
-        moved half the skin (less a rounding margin) since the search. One host sync."""
+    def comparable(self, p: Particles, boundary: Boundary | None) -> bool:
+        """Whether ``p`` are the particles this list was searched over (count, ids, device,
+        dtype), with the same support and boundary and the reference positions kept."""
         x0 = self.reference_x
-        if x0 is None or skin <= 0 or self.skin != skin or self.support != p.support \
-                or self.boundary is not boundary or x0.shape[0] != p.n \
-                or x0.device != p.x.device or x0.dtype != p.x.dtype:
+        if x0 is None or self.support != p.support or self.boundary is not boundary \
+                or x0.shape[0] != p.n or x0.device != p.x.device or x0.dtype != p.x.dtype:
             return False
-        if self.ids is not p.ids and not torch.equal(self.ids, p.ids):
-            return False
+        return self.ids is p.ids or torch.equal(self.ids, p.ids)
+
+    def displacement(self, p: Particles) -> tuple[float, float] | None:
+        """(the largest distance a particle of ``p`` moved since the search, the rounding
+        margin of that comparison), or None when the positions are not finite. ``p`` must be
+        :meth:`comparable`. One host sync."""
         if p.n == 0:
-            return True
-        d2, big = torch.stack([((p.x - x0) ** 2).sum(-1).max(),
+            return 0.0, 0.0
+        d2, big = torch.stack([((p.x - self.reference_x) ** 2).sum(-1).max(),
                                p.x.abs().max()]).tolist()      # one host sync per step
         if not (math.isfinite(d2) and math.isfinite(big)):
-            return False                 # let the search report the bad positions
+            return None                  # let the search report the bad positions
         # rounding margin: the float32 distances of the build and of now are each off by a few
         # ulps of the coordinates
-        margin = 16.0 * torch.finfo(p.x.dtype).eps * (big + p.support + skin)
-        return math.sqrt(d2) < 0.5 * skin - margin
+        return math.sqrt(d2), 16.0 * torch.finfo(p.x.dtype).eps * (big + p.support + self.skin)
+
+    def holds(self, p: Particles, boundary: Boundary | None, skin: float) -> bool:
+        """Whether the list still holds every pair within the support of ``p``: searched with
+        this ``skin`` over the same particles (:meth:`comparable`), and no particle moved half
+        the skin (less a rounding margin) since the search. One host sync."""
+        if skin <= 0 or self.skin != skin or not self.comparable(p, boundary):
+            return False
+        moved = self.displacement(p)
+        return moved is not None and moved[0] < 0.5 * skin - moved[1]
 
     def reused(self) -> NeighbourList:
         """This list, for one more step."""
-        return replace(self, rebuilt=False, reuses=self.reuses + 1)
+        return replace(self, rebuilt=False, reuses=self.reuses + 1, age=self.age + 1)
 
 
 @dataclass(frozen=True)

@@ -345,7 +345,7 @@ def as_dtype(p, nb, b, dtype):
 @pytest.mark.parametrize("walls", [True, False])
 def test_fused_dfsph_iteration_is_its_composition_bit_for_bit(ext, scene, monkeypatch, dtype,  # noqa: F811
                                                               walls):
-    """PairGradients.residual and .update (one native call each) against the tensor
+    """PairGradients.alpha, .residual and .update (one native call each) against the tensor
     operations they fuse, on the jittered dam break with and without its tank's walls, both
     residuals (density and divergence) and both wall-pressure heads (gravity, none)."""
     p, b = scene
@@ -363,6 +363,7 @@ def test_fused_dfsph_iteration_is_its_composition_bit_for_bit(ext, scene, monkey
     for fused in (True, False):
         if not fused:
             grads.fused = None
+        out[fused, "alpha"] = (grads.alpha(rho),)
         for density_mode in (True, False):
             r = grads.residual(v, rho, 2e-3, density_mode)
             for name, accel in (("gravity", gravity), ("none", torch.zeros_like(gravity))):
@@ -371,6 +372,8 @@ def test_fused_dfsph_iteration_is_its_composition_bit_for_bit(ext, scene, monkey
     for key in [k for k in out if k[0]]:
         got, want = out[key], out[(False,) + key[1:]]
         assert all(torch.equal(a, w) for a, w in zip(got, want)), key
+    alpha = out[True, "alpha"][0]
+    assert bool((alpha > 0).all()) and float(alpha.max()) > 1.5 * float(alpha.min())
     r, vn, kn = out[True, True, "gravity"]
     assert float((vn - v).abs().max()) > 0 and bool((kn > 0).any()) and bool((kn == 0).any())
 
@@ -386,8 +389,8 @@ def test_dfsph_native_matches_torch_on_the_dam_break(ext, scene, monkeypatch):  
     monkeypatch.setattr(native, "row_sums", lambda *a: kernels.append(a[3]) or real(*a))
     fused = spy_fused(monkeypatch)
     got = dfsph_solves(p, b, nb)
-    assert {"alpha_sums", "continuity", "continuity_wall"} <= set(kernels)
-    assert {"dfsph_residual", "dfsph_update"} <= set(fused)    # the iterations, fused
+    assert {"continuity", "continuity_wall"} <= set(kernels)
+    assert {"dfsph_alpha", "dfsph_residual", "dfsph_update"} <= set(fused)  # alpha, iterations
     assert want[0].abs().max() > 0 and want[3][0] + want[3][1] > 2   # it iterated
     for w, g in zip(want[:3], got[:3]):
         assert torch.equal(g, w)                   # the same arithmetic: bit for bit
@@ -604,3 +607,17 @@ def test_fused_dfsph_kernels_check_their_arguments(ext, scene):  # noqa: F811
     with pytest.raises(RuntimeError, match="velocities"):
         ext.dfsph_residual(nb.rows.offsets, grads.dx, grads.cp, nb.j, woff, bdx, cb, vt[:, 1:],
                            rho, 1e-3, 1000.0, True)
+
+    def alpha(**kw):
+        a = dict(off=nb.rows.offsets, dxt=grads.dx, r=nb.r, cp=grads.cp, woff=woff, bdxt=bdx,
+                 br=nb.br, cb=cb, psi=grads.psi, rho=rho)
+        a.update(kw)
+        return ext.dfsph_alpha(*a.values(), p.support, 1.0, 1e-12, p.mass, 1.0, 1e-9)
+
+    assert torch.isfinite(alpha()).all()                       # consistent: runs
+    with pytest.raises(RuntimeError, match="not as long as its offsets"):
+        alpha(cp=grads.cp[:-1])
+    with pytest.raises(RuntimeError, match="not as long as its offsets"):
+        alpha(psi=grads.psi[:-1])                              # psi per wall pair
+    with pytest.raises(RuntimeError, match="one dtype"):
+        alpha(rho=rho.double())

@@ -24,7 +24,7 @@ from sphgraph.nodes.forces import artificial_viscosity, laplacian_viscosity, pre
 from sphgraph.nodes.kernels import spiky_gradient_normalisation
 from sphgraph.nodes.eos import pressure_from_density
 from sphgraph.nodes.integrators import SymplecticEuler
-from sphgraph.nodes.neighbours import NeighbourSearch
+from sphgraph.nodes.neighbours import MIN_STEPS, NeighbourSearch, skin_to_use
 from sphgraph.nodes.outputs import ParticleOutput
 from sphgraph.nodes.search import radius_pairs
 from sphgraph.nodes.search.order import reorder, zorder_permutation
@@ -128,8 +128,9 @@ class Search:
     """A neighbour node with its Verlet list carried from call to call, as the scheduler carries
     the graph state (``state.verlet``)."""
 
-    def __init__(self, skin, backend="cell_list"):
-        self.node = NeighbourSearch("nb", NeighbourSearch.Params(skin=skin, backend=backend))
+    def __init__(self, skin, backend="cell_list", adaptive=True):
+        self.node = NeighbourSearch("nb", NeighbourSearch.Params(skin=skin, backend=backend,
+                                                                 adaptive=adaptive))
         self.node.setup(ctx())
         self.verlet = None
 
@@ -147,8 +148,8 @@ class Search:
         return self.verlet.reuses
 
 
-def search(skin, backend="cell_list"):
-    return Search(skin, backend)
+def search(skin, backend="cell_list", adaptive=True):
+    return Search(skin, backend, adaptive)
 
 
 def wcsph_accel(p, nb, b):
@@ -176,7 +177,7 @@ def within(nb: Neighbours, x, xb):
 
 def test_skin_pairs_exact_every_step(scene):
     p, b = scene
-    node = search(0.1)
+    node = search(0.1, adaptive=False)      # the list itself (the adaptive choice: below)
     for _ in range(60):
         nb = node.run(ctx(), p, b)["neighbours"]
         (i, j), (bi, bj) = within(nb, p.x, b.x)
@@ -191,7 +192,7 @@ def test_skin_pairs_exact_every_step(scene):
 
 def test_skin_agrees_with_search_every_step(scene):
     p0, b = scene
-    fast, every = search(0.1), search(0.0)
+    fast, every = search(0.1, adaptive=False), search(0.0)
     p, q = p0, p0
     for step in range(80):
         nb_f = fast.run(ctx(), p, b)["neighbours"]
@@ -228,6 +229,50 @@ def test_skin_rebuild_triggers(scene):
     assert node.builds == 4 and int(nb.i.max()) < fewer.n
     node.run(ctx(), fewer, None)                       # the boundary changed
     assert node.builds == 5
+
+
+def test_adaptive_skin_follows_the_motion_per_step(scene):
+    """The list is searched with the skin only while the motion per step lets it last
+    MIN_STEPS steps: a flow that outruns the skin gets searches within h alone (the pairs of a
+    search at h), a slow one the skin again; ``adaptive: false`` keeps the skin."""
+    p, b = scene
+    h, skin = p.support, 0.1 * p.support
+
+    def shifted(q, d):                     # every particle moved by d along x
+        return replace(q, x=q.x + torch.tensor([d, 0.0, 0.0], dtype=q.x.dtype))
+
+    def cutoffs(node, q, steps, d):
+        out = []
+        for _ in range(steps):
+            q = shifted(q, d)
+            nb = node.run(ctx(), q, b)["neighbours"]
+            (i, j), (bi, bj) = within(nb, q.x, b.x)
+            wi, wj = radius_pairs(q.x, None, h, backend="brute")
+            wbi, wbj = radius_pairs(q.x, b.x, h, backend="brute")
+            assert torch.equal(i, wi) and torch.equal(j, wj)
+            assert torch.equal(bi, wbi) and torch.equal(bj, wbj)
+            out.append(nb.cutoff / h)
+        return q, out
+
+    node = search(0.1)
+    assert node.run(ctx(), p, b)["neighbours"].cutoff == pytest.approx(1.1 * h)  # from rest
+    # a whole skin a step: the list with the skin is gone after its first step, then every
+    # search is at h alone
+    q, seen = cutoffs(node, p, 4, skin)
+    assert seen == [pytest.approx(1.0)] * 4 and node.builds == 5 and node.reuses == 0
+    # slow again (a tenth of the rebuild distance a step, under 1 / MIN_STEPS of it): the
+    # next search, told by the last step's motion, has the skin, and its list lasts
+    slow = 0.1 * 0.5 * skin
+    assert MIN_STEPS * slow < 0.5 * skin
+    q, seen = cutoffs(node, q, 5, slow)
+    assert seen == [pytest.approx(1.1)] * 5 and node.builds == 6 and node.reuses == 4
+    fixed = search(0.1, adaptive=False)
+    fixed.run(ctx(), p, b)
+    _, seen = cutoffs(fixed, p, 4, skin)
+    assert seen == [pytest.approx(1.1)] * 4 and fixed.builds == 5
+    # the choice itself: the skin when MIN_STEPS steps of the motion stay within half of it
+    assert skin_to_use(skin, 0.5 * skin / MIN_STEPS) == skin
+    assert skin_to_use(skin, 0.5 * skin / MIN_STEPS * 1.01) == 0.0
 
 
 @pytest.mark.parametrize("backend", ["brute", "cell_list"])
