@@ -28,11 +28,13 @@ pairs (1.33x at 0.1 h) are paid in every iteration of the pressure solve (1.2-1.
 steps). So the skin adapts (``adaptive``, on by default): at each search the node takes the
 largest distance a particle moved per step under the last list (its displacement over its
 steps; the positions of a search are kept even without the skin) and searches with the skin
-only if a list would then last ``MIN_STEPS`` steps, else within h alone, for one step
-(:func:`skin_to_use`). The choice follows the positions alone, so a run is as deterministic
-as before. DFSPH's and WCSPH's results are the same bit for bit at any skin (their sums gain
-only exact zeros); PCISPH's are not (its predicted densities see the extra pairs that come
-within h at the predicted positions).
+only if ``MIN_STEPS`` steps of that motion fit in half the skin, else within h alone, for one
+step (:func:`skin_to_use`). The choice follows the positions alone, so a run is as
+deterministic as before. DFSPH's and WCSPH's results are the same bit for bit at any skin
+(their sums gain exact zeros; a pair within an ulp of h, which the search at h leaves out and
+a kernel may weigh by a rounding residue, is the one exception in principle: every shipped
+WCSPH and DFSPH graph gave the same bits); PCISPH's are not (its predicted densities see the
+extra pairs that come within h at the predicted positions).
 
 The list is a value, ``nodes.types.NeighbourList`` (JAX-MD's ``NeighborList`` is the model),
 carried from step to step as declared graph state: the node reads the last step's list on its
@@ -78,8 +80,8 @@ class NeighbourParams(NodeParams):
                         "is reused until some particle has moved skin h / 2 (exact); 0 = "
                         "search every step")
     adaptive: bool = Field(True, description="search within h alone while the flow outruns "
-                           "the skin (the last list's motion per step says a list with the "
-                           "skin would not last 2 steps), with the skin again once it would")
+                           "the skin (two steps of the last list's motion per step do not fit "
+                           "in half the skin), with the skin again once they do")
 
 
 class NeighbourSearch(Node):
@@ -107,7 +109,7 @@ class NeighbourSearch(Node):
         moved = None
         if verlet is not None and skin > 0 and verlet.comparable(particles, boundary):
             moved = verlet.displacement(particles)
-        if moved is not None and verlet.skin == skin > 0 and moved[0] < 0.5 * skin - moved[1]:
+        if moved is not None and verlet.holds(particles, boundary, skin, moved):
             nl = verlet.reused()                    # every pair within h is still in it
         else:
             if verlet is None and skin > 0 and ctx.step == 1 and ctx.phase == "step":
@@ -177,17 +179,19 @@ class NeighbourSearch(Node):
         return build_index(boundary.x, radius)
 
 
-MIN_STEPS = 2   # a list searched with the skin must be expected to last this many steps
-                # (to be reused at least once): it costs (1 + skin)^3 the pairs in every pair
-                # pass of every step it serves, and an incompressible solver makes many
-                # (docs/benchmarks.md: at 0.2 h a step a 0.1 h skin made DFSPH and PCISPH
-                # steps 1.2-1.7x slower)
+MIN_STEPS = 2   # the skin is used when this many steps of the flow's motion fit in half of
+                # it (the rebuild distance): the list is then reused at least once, with a
+                # margin for a flow that speeds up. A list with the skin costs (1 + skin)^3
+                # the pairs in every pair pass of every step it serves, and an incompressible
+                # solver makes many (docs/benchmarks.md: at 0.2 h a step a 0.1 h skin made
+                # DFSPH and PCISPH steps 1.2-1.7x slower)
 
 
 def skin_to_use(skin: float, motion: float) -> float:
-    """The skin of the next search [m]: ``skin`` when the largest distance a particle moved in
-    one step (``motion``, the last list's mean over its steps) lets a list last ``MIN_STEPS``
-    steps (it is rebuilt at skin / 2), else 0 (a search within h, for one step)."""
+    """The skin of the next search [m]: ``skin`` when ``MIN_STEPS`` steps of ``motion`` (the
+    largest distance a particle moved in one step, the last list's mean over its steps) fit
+    within ``skin / 2``, the distance at which a list is rebuilt; else 0 (a search within h,
+    for one step)."""
     return skin if MIN_STEPS * motion <= 0.5 * skin else 0.0
 
 

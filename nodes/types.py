@@ -192,13 +192,17 @@ class NeighbourList:
         # ulps of the coordinates
         return math.sqrt(d2), 16.0 * torch.finfo(p.x.dtype).eps * (big + p.support + self.skin)
 
-    def holds(self, p: Particles, boundary: Boundary | None, skin: float) -> bool:
+    def holds(self, p: Particles, boundary: Boundary | None, skin: float,
+              moved: tuple[float, float] | None = None) -> bool:
         """Whether the list still holds every pair within the support of ``p``: searched with
         this ``skin`` over the same particles (:meth:`comparable`), and no particle moved half
-        the skin (less a rounding margin) since the search. One host sync."""
+        the skin (less a rounding margin) since the search. ``moved``: this list's
+        :meth:`displacement` for ``p`` when the caller has it, else it is measured (one host
+        sync)."""
         if skin <= 0 or self.skin != skin or not self.comparable(p, boundary):
             return False
-        moved = self.displacement(p)
+        if moved is None:
+            moved = self.displacement(p)
         return moved is not None and moved[0] < 0.5 * skin - moved[1]
 
     def reused(self) -> NeighbourList:

@@ -232,14 +232,17 @@ def test_skin_rebuild_triggers(scene):
 
 
 def test_adaptive_skin_follows_the_motion_per_step(scene):
-    """The list is searched with the skin only while the motion per step lets it last
-    MIN_STEPS steps: a flow that outruns the skin gets searches within h alone (the pairs of a
-    search at h), a slow one the skin again; ``adaptive: false`` keeps the skin."""
+    """The list is searched with the skin only while MIN_STEPS steps of the motion fit in half
+    the skin: a flow that outruns the skin gets searches within h alone, a slow one the skin
+    again, and every step's pairs within h are a brute-force search's (the particles move
+    relative to each other, in random directions); ``adaptive: false`` keeps the skin."""
     p, b = scene
     h, skin = p.support, 0.1 * p.support
+    gen = torch.Generator().manual_seed(5)
 
-    def shifted(q, d):                     # every particle moved by d along x
-        return replace(q, x=q.x + torch.tensor([d, 0.0, 0.0], dtype=q.x.dtype))
+    def shifted(q, d):                     # every particle moved by d, each its own way
+        u = torch.randn(q.n, 3, generator=gen, dtype=q.x.dtype)
+        return replace(q, x=q.x + d * u / u.norm(dim=-1, keepdim=True))
 
     def cutoffs(node, q, steps, d):
         out = []
@@ -266,6 +269,10 @@ def test_adaptive_skin_follows_the_motion_per_step(scene):
     assert MIN_STEPS * slow < 0.5 * skin
     q, seen = cutoffs(node, q, 5, slow)
     assert seen == [pytest.approx(1.1)] * 5 and node.builds == 6 and node.reuses == 4
+    # fast again: the long-lived list's mean motion lags, so at most two more steps have the
+    # skin, then searches within h alone
+    q, seen = cutoffs(node, q, 5, 0.4 * skin)
+    assert seen[2:] == [pytest.approx(1.0)] * 3
     fixed = search(0.1, adaptive=False)
     fixed.run(ctx(), p, b)
     _, seen = cutoffs(fixed, p, 4, skin)
