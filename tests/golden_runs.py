@@ -19,7 +19,8 @@ import torch
 ROOT = Path(__file__).resolve().parent.parent
 GRAPHS = ROOT / "graphs"
 GOLDEN = Path(__file__).with_name("data") / "golden.json"
-UNTIL = 0.012        # simulated seconds: 10-40 steps of each scene
+UNTIL = 0.012        # simulated seconds: 10-40 steps of each WCSPH scene
+UNTIL_INCOMPRESSIBLE = 0.05   # PCISPH and DFSPH take steps of 2-5 ms: 10-25 steps in this
 PREVIEWS = {p.stem[: -len("_preview")]: p.name for p in GRAPHS.glob("*_preview.json")}
 CONTROL_SUFFIXES = ("_controlled", "_blended", "_guided")
 
@@ -51,13 +52,20 @@ def shipped_graphs() -> list[Path]:
     return sorted(GRAPHS.glob("*.json"))
 
 
+def until_for(path: Path) -> float:
+    """How long a graph runs here: long enough for some ten steps of its solver."""
+    from sphgraph.graph.loader import load_graph        # noqa: PLC0415 (imported late)
+    solver = load_graph(path).node("solver")
+    return UNTIL if solver is None or solver.type == "solver.wcsph" else UNTIL_INCOMPRESSIBLE
+
+
 def run_all(workdir: Path) -> dict:
     from sphgraph.runtime.session import run_graph      # noqa: PLC0415 (test helper, imported late)
     out: dict = {}
     keyframes = {}
     for scene, preview in PREVIEWS.items():
         d = workdir / f"{scene}_preview"
-        run_graph(GRAPHS / preview, out=d, until=2 * UNTIL, progress=False)
+        run_graph(GRAPHS / preview, out=d, until=2 * until_for(GRAPHS / preview), progress=False)
         keyframes[scene] = d / "run.mcap"
     for path in shipped_graphs():
         sets = []
@@ -68,14 +76,15 @@ def run_all(workdir: Path) -> dict:
                 for suffix in CONTROL_SUFFIXES:
                     scene = scene.split(suffix)[0]
                 sets.append(f"{node['id']}.keyframes={keyframes[scene]}")
-        res = run_graph(path, sets=sets, until=UNTIL, progress=False)
-        out[path.name] = {"steps": res.steps, **state_hash(res.state)}
+        until = until_for(path)
+        res = run_graph(path, sets=sets, until=until, progress=False)
+        out[path.name] = {"until": until, "steps": res.steps, **state_hash(res.state)}
     return out
 
 
 def compute() -> dict:
     with tempfile.TemporaryDirectory() as tmp:
-        return {"platform": platform_key(), "until": UNTIL, "graphs": run_all(Path(tmp))}
+        return {"platform": platform_key(), "graphs": run_all(Path(tmp))}
 
 
 if __name__ == "__main__":
