@@ -47,6 +47,35 @@ def test_native_deposit_is_the_torch_deposit_bit_for_bit(ext, spacing, walls):
     assert float(want[0].sum()) > 0
 
 
+@pytest.mark.parametrize("spacing", [0.045454, 0.0183, 0.01])
+@pytest.mark.parametrize("walls", [WALLS, None])
+@pytest.mark.parametrize("where", ["corner", "middle", "beyond", "everywhere"])
+def test_fields_over_the_particles_box_are_the_whole_grids_bit_for_bit(ext, spacing, walls,
+                                                                        where):
+    """GuideGrid.fields deposits and smooths over the box its particles reach: the same values
+    as the deposit and smoothing over the whole grid, bit for bit, wherever the fluid is (a
+    corner, the middle, partly beyond the grid, everywhere)."""
+    grid = GuideGrid((0.0, 0.0, 0.0), 0.0227, (72, 18, 26), 0.045, walls)
+    g = torch.Generator().manual_seed(7)
+    n = 4000
+    lo, size = {"corner": ((0.0, 0.0, 0.0), (0.3, 0.15, 0.2)),
+                "middle": ((0.6, 0.1, 0.2), (0.3, 0.15, 0.2)),
+                "beyond": ((1.4, 0.3, -0.05), (0.4, 0.2, 0.2)),
+                "everywhere": ((-0.02, -0.02, -0.02), (1.7, 0.45, 0.64))}[where]
+    x = torch.tensor(lo) + torch.rand(n, 3, generator=g) * torch.tensor(size)
+    v = torch.randn(n, 3, generator=g)
+    box = grid.reach_box(x, spacing)
+    assert (box is None) == (where == "everywhere")
+    want = grid.smooth(grid.deposit(x, v, spacing))
+    got = grid.fields(x, v, spacing)
+    assert torch.equal(got, want) and float(want[0].sum()) > 0
+    if box is not None:                     # and the box holds every non-zero value
+        (i, j, k), (a, b, c) = box
+        inside = torch.zeros_like(want[0], dtype=torch.bool)
+        inside[i:i + a, j:j + b, k:k + c] = True
+        assert not bool(want[:, ~inside].any())
+
+
 def test_native_deposit_of_no_particles_is_zero(ext):
     grid = GuideGrid((0.0, 0.0, 0.0), 0.01, (4, 5, 6), 0.01, None)
     got = grid.deposit(torch.zeros(0, 3), torch.zeros(0, 3), 0.01)

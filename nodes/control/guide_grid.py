@@ -124,7 +124,7 @@ class GuideGrid:
         if ext is None:
             return self.deposit_torch(xd, v, spacing)
         return ext.deposit(xd.contiguous(), v.to(torch.float32).contiguous(), list(self.lo),
-                           float(self.cell), float(spacing / self.cell), list(self.shape))
+                           float(self.cell), float(spacing / self.cell), list(self.shape), [])
 
     def _inside_walls(self, x: torch.Tensor, spacing: float) -> torch.Tensor:
         """Positions (float32) with every cube moved inside the walls, when they are known."""
@@ -209,8 +209,47 @@ class GuideGrid:
         return out.squeeze(0)
 
     def fields(self, x: torch.Tensor, v: torch.Tensor, spacing: float) -> torch.Tensor:
-        """phi and M (4, nx, ny, nz) of particles (x, v) of the given spacing."""
-        return self.smooth(self.deposit(x, v, spacing))
+        """phi and M (4, nx, ny, nz) of particles (x, v) of the given spacing. On the CPU the
+        deposit and the smoothing run over the box of cells the particles' cubes and the
+        smoothing reach (:meth:`reach_box`) and the rest is zero: the same values as over the
+        whole grid (the cells beyond the box hold zeros, which add nothing to a sum), at the
+        box's cost (the obstacle's HR fields at t = 0.3 s, 42 % of the grid: 3.0 -> 2.5 ms)."""
+        ext = native_kernels() if x.device.type == "cpu" else None
+        if ext is None:
+            return self.smooth(self.deposit(x, v, spacing))
+        xd = self._inside_walls(x, spacing)
+        box = self.reach_box(xd, spacing, inside=True)
+        if box is None:
+            return self.smooth(self.deposit(x, v, spacing))
+        f = ext.deposit(xd.contiguous(), v.to(torch.float32).contiguous(), list(self.lo),
+                        float(self.cell), float(spacing / self.cell), list(self.shape),
+                        [*box[0], *box[1]])
+        out = torch.zeros((4, *self.shape), dtype=torch.float32)
+        (i, j, k), (a, b, c) = box
+        out[:, i:i + a, j:j + b, k:k + c] = self.smooth(f)
+        return out
+
+    def reach_box(self, x: torch.Tensor, spacing: float, inside: bool = False):
+        """((i0, j0, k0), (n0, n1, n2)): the cells that particles x (cubes of side ``spacing``,
+        moved inside the walls as the deposit moves them; ``inside``: x are so already) touch,
+        widened by the smoothing's reach and a cell of rounding each way, within the grid;
+        None when that is the whole grid or there are no particles (one host sync)."""
+        if x.shape[0] == 0:
+            return None
+        xd = x if inside else self._inside_walls(x, spacing)
+        lo_x, hi_x = torch.stack([xd.amin(0), xd.amax(0)]).double().tolist()
+        w = spacing / self.cell
+        r = int(math.ceil(TRUNCATE * self.sigma / self.cell))     # the taps' radius
+        start, size = [], []
+        for a in range(3):
+            c0 = math.floor((lo_x[a] - self.lo[a]) / self.cell - 0.5 * w) - 1 - r
+            c1 = math.floor((hi_x[a] - self.lo[a]) / self.cell + 0.5 * w) + 1 + r
+            c0, c1 = max(c0, 0), min(c1, self.shape[a] - 1)
+            if c1 < c0:
+                return None
+            start.append(c0)
+            size.append(c1 - c0 + 1)
+        return None if tuple(size) == tuple(self.shape) else (tuple(start), tuple(size))
 
     # -- grid -> particles --------------------------------------------------------------------
     def sample(self, f: torch.Tensor, x: torch.Tensor) -> torch.Tensor:

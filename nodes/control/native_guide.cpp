@@ -141,16 +141,27 @@ std::tuple<Tensor, int64_t, double> screened_poisson(Tensor a, Tensor rhs, doubl
 // its K^3 cells in C order, so every cell's sum is the torch path's index_add_ order; the two
 // halves of the particles on two threads, their grids added). x: (N, 3)
 // float32, already clamped inside the walls; lo: the grid's corner; v: (N, 3) float32.
+// `box` (empty: the whole grid): (i0, j0, k0, n0, n1, n2), the grid's cells i0 .. i0 + n0 - 1
+// (and so on) that every particle's cube lies in; the result is then those cells alone,
+// (4, n0, n1, n2), the same values (the same arithmetic in grid coordinates; the adds of a
+// zero weight, which the whole grid puts on its edge cells, go to the box's edge cells).
 Tensor deposit(Tensor x, Tensor v, std::vector<double> lo, double cell, double w,
-               std::vector<int64_t> shape) {
+               std::vector<int64_t> shape, std::vector<int64_t> box) {
   TORCH_CHECK(x.dim() == 2 && x.size(1) == 3 && v.sizes() == x.sizes(), "x, v: (N, 3)");
   TORCH_CHECK(x.scalar_type() == torch::kFloat && v.scalar_type() == torch::kFloat, "float32");
   TORCH_CHECK(lo.size() == 3 && shape.size() == 3, "lo and shape: three values");
+  if (box.empty()) box = {0, 0, 0, shape[0], shape[1], shape[2]};
+  TORCH_CHECK(box.size() == 6, "box: (i0, j0, k0, n0, n1, n2)");
+  for (int a = 0; a < 3; ++a)
+    TORCH_CHECK(box[a] >= 0 && box[3 + a] >= 1 && box[a] + box[3 + a] <= shape[a],
+                "box: cells outside the grid");
   x = x.contiguous();
   v = v.contiguous();
-  const int64_t N = x.size(0), cells = shape[0] * shape[1] * shape[2];
+  const int64_t N = x.size(0), cells = box[3] * box[4] * box[5];
+  const int64_t b_lo[3] = {box[0], box[1], box[2]};
+  const int64_t b_hi[3] = {box[0] + box[3] - 1, box[1] + box[4] - 1, box[2] + box[5] - 1};
   const int K = static_cast<int>(std::ceil(w)) + 1;
-  Tensor out = torch::zeros({4, shape[0], shape[1], shape[2]}, x.options());
+  Tensor out = torch::zeros({4, box[3], box[4], box[5]}, x.options());
   const float* X = x.data_ptr<float>();
   const float* V = v.data_ptr<float>();
   const float fcell = static_cast<float>(cell), fw = static_cast<float>(w);
@@ -178,14 +189,16 @@ Tensor deposit(Tensor x, Tensor v, std::vector<double> lo, double cell, double w
         const int64_t i = static_cast<int64_t>(c);
         const bool inside = i >= 0 && i < shape[a];
         ov[a * K + k] = ol * (inside ? 1.0f : 0.0f);
-        id[a * K + k] = std::min(std::max<int64_t>(i, 0), shape[a] - 1);
+        id[a * K + k] = std::min(std::max<int64_t>(std::min(std::max<int64_t>(i, 0),
+                                                            shape[a] - 1), b_lo[a]),
+                                 b_hi[a]) - b_lo[a];
       }
     }
     const float vals[4] = {1.0f, V[3 * p], V[3 * p + 1], V[3 * p + 2]};
     for (int kx = 0; kx < K; ++kx)
       for (int ky = 0; ky < K; ++ky)
         for (int kz = 0; kz < K; ++kz) {
-          const int64_t flat = (id[kx] * shape[1] + id[K + ky]) * shape[2] + id[2 * K + kz];
+          const int64_t flat = (id[kx] * box[4] + id[K + ky]) * box[5] + id[2 * K + kz];
           const float wt = (ov[kx] * ov[K + ky]) * ov[2 * K + kz];
           for (int ch = 0; ch < 4; ++ch) o[ch * cells + flat] += wt * vals[ch];
         }
