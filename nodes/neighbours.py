@@ -136,10 +136,11 @@ class NeighbourSearch(Node):
         return backend
 
     def _search(self, particles: Particles, boundary: Boundary | None, skin: float,
-                last: NeighbourList | None, keep_x: bool = True) -> NeighbourList:
+                last: NeighbourList | None, keep_x: bool) -> NeighbourList:
         """A new list within h + skin; the wall index of ``last`` serves again for the same
         boundary and radius. ``keep_x``: keep the positions of the search (to tell at the next
-        step how far the particles moved) even at skin 0."""
+        step how far the particles moved: whenever the node has a skin, even if this search
+        has none)."""
         params, x, backend = self.params, particles.x, self.backend
         radius = particles.support + skin
         walls = None
@@ -162,7 +163,7 @@ class NeighbourSearch(Node):
             raise NodeError(self.id, str(e)) from None
         return NeighbourList(
             rows=Rows(i, particles.n), j=j, wall_rows=Rows(bi, particles.n), bj=bj,
-            reference_x=x.clone() if skin > 0 or keep_x else None, ids=particles.ids,
+            reference_x=x.clone() if keep_x else None, ids=particles.ids,
             support=particles.support, skin=skin, boundary=boundary, walls=walls,
             builds=1 if last is None else last.builds + 1,
             reuses=0 if last is None else last.reuses)

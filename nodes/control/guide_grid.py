@@ -119,12 +119,17 @@ class GuideGrid:
         before smoothing. Particles outside the grid add only their overlap with it. On the CPU
         the native kernel (``native_guide.cpp``, the same float32 operations in the same order,
         bit for bit), else :meth:`deposit_torch`."""
-        xd = self._inside_walls(x, spacing)
-        ext = native_kernels() if x.device.type == "cpu" else None
+        return self._deposit(self._inside_walls(x, spacing), v, spacing)
+
+    def _deposit(self, xd: torch.Tensor, v: torch.Tensor, spacing: float, box=None):
+        """:meth:`deposit` of positions already inside the walls; ``box`` (a
+        :meth:`reach_box`, native kernel only): the fields over those cells alone."""
+        ext = native_kernels() if xd.device.type == "cpu" else None
         if ext is None:
             return self.deposit_torch(xd, v, spacing)
         return ext.deposit(xd.contiguous(), v.to(torch.float32).contiguous(), list(self.lo),
-                           float(self.cell), float(spacing / self.cell), list(self.shape), [])
+                           float(self.cell), float(spacing / self.cell), list(self.shape),
+                           [] if box is None else [*box[0], *box[1]])
 
     def _inside_walls(self, x: torch.Tensor, spacing: float) -> torch.Tensor:
         """Positions (float32) with every cube moved inside the walls, when they are known."""
@@ -214,19 +219,15 @@ class GuideGrid:
         smoothing reach (:meth:`reach_box`) and the rest is zero: the same values as over the
         whole grid (the cells beyond the box hold zeros, which add nothing to a sum), at the
         box's cost (the obstacle's HR fields at t = 0.3 s, 42 % of the grid: 3.0 -> 2.5 ms)."""
-        ext = native_kernels() if x.device.type == "cpu" else None
-        if ext is None:
-            return self.smooth(self.deposit(x, v, spacing))
         xd = self._inside_walls(x, spacing)
-        box = self.reach_box(xd, spacing, inside=True)
+        native = x.device.type == "cpu" and native_kernels() is not None
+        box = self.reach_box(xd, spacing, inside=True) if native else None
+        f = self.smooth(self._deposit(xd, v, spacing, box))
         if box is None:
-            return self.smooth(self.deposit(x, v, spacing))
-        f = ext.deposit(xd.contiguous(), v.to(torch.float32).contiguous(), list(self.lo),
-                        float(self.cell), float(spacing / self.cell), list(self.shape),
-                        [*box[0], *box[1]])
+            return f
         out = torch.zeros((4, *self.shape), dtype=torch.float32)
         (i, j, k), (a, b, c) = box
-        out[:, i:i + a, j:j + b, k:k + c] = self.smooth(f)
+        out[:, i:i + a, j:j + b, k:k + c] = f
         return out
 
     def reach_box(self, x: torch.Tensor, spacing: float, inside: bool = False):

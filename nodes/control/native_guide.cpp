@@ -144,7 +144,8 @@ std::tuple<Tensor, int64_t, double> screened_poisson(Tensor a, Tensor rhs, doubl
 // `box` (empty: the whole grid): (i0, j0, k0, n0, n1, n2), the grid's cells i0 .. i0 + n0 - 1
 // (and so on) that every particle's cube lies in; the result is then those cells alone,
 // (4, n0, n1, n2), the same values (the same arithmetic in grid coordinates; the adds of a
-// zero weight, which the whole grid puts on its edge cells, go to the box's edge cells).
+// zero weight, which the whole grid puts on its edge cells, go to the box's edge cells: the
+// box lies in the grid, so clamping to it clamps to the grid too).
 Tensor deposit(Tensor x, Tensor v, std::vector<double> lo, double cell, double w,
                std::vector<int64_t> shape, std::vector<int64_t> box) {
   TORCH_CHECK(x.dim() == 2 && x.size(1) == 3 && v.sizes() == x.sizes(), "x, v: (N, 3)");
@@ -189,9 +190,7 @@ Tensor deposit(Tensor x, Tensor v, std::vector<double> lo, double cell, double w
         const int64_t i = static_cast<int64_t>(c);
         const bool inside = i >= 0 && i < shape[a];
         ov[a * K + k] = ol * (inside ? 1.0f : 0.0f);
-        id[a * K + k] = std::min(std::max<int64_t>(std::min(std::max<int64_t>(i, 0),
-                                                            shape[a] - 1), b_lo[a]),
-                                 b_hi[a]) - b_lo[a];
+        id[a * K + k] = std::min(std::max<int64_t>(i, b_lo[a]), b_hi[a]) - b_lo[a];
       }
     }
     const float vals[4] = {1.0f, V[3 * p], V[3 * p + 1], V[3 * p + 2]};
