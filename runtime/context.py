@@ -1,6 +1,7 @@
 """The run context handed to every node (implements ``nodes.io.RunContext``)."""
 from __future__ import annotations
 
+import gc
 import hashlib
 import math
 import sys
@@ -56,8 +57,14 @@ class Context:
         topics = list(topics)
         rec = recover_messages(path, topics)
         messages: dict[str, list] = {t: [] for t in topics}
-        for topic, t, msg in rec:
-            messages[topic].append((t, msg))
+        collecting = gc.isenabled()
+        gc.disable()    # decoded JSON holds no cycles: no collections while the log is read
+        try:
+            for topic, t, msg in rec:
+                messages[topic].append((t, msg))
+        finally:
+            if collecting:
+                gc.enable()
         if not rec.report.damaged:
             return messages, None
         holder = lock_holder(Path(path))

@@ -87,9 +87,9 @@ def displaced(d, tau_x=0.1, reach=2.0, cell=0.01, coarsening=1):
     g = GuideGrid((0.0, 0.0, 0.0), cell, (n, n, n), 0.01, BOX)
     lr = g.fields(*box((0.05, 0.05, 0.05), (0.15, 0.15, 0.15), 0.01), 0.01)
     x, v = box((0.05, 0.05, 0.05), (0.15, 0.15, 0.15), 0.005, (d, 0.0, 0.0))
-    hr = g.fields(x, v, 0.005)
-    c = guide_correction(g, lr, hr, torch.ones(2, n, n, n), 1.0, 1.0 / tau_x, reach, 10.0,
-                         1e-3, 500, coarsening)
+    hr = g.fields_block(x, v, 0.005)
+    c = guide_correction(g, lr, ((0, 0, 0), g.shape), hr, torch.ones(2, n, n, n), 1.0,
+                         1.0 / tau_x, reach, 10.0, 1e-3, 500, coarsening)
     return g, c, x, v
 
 
@@ -102,7 +102,7 @@ def test_a_rigidly_displaced_body_gets_the_velocity_that_carries_it_back(d, cell
     the gradient on the fine grid; 0.2 m / 0.004 m = 50 cells, coarsened by 3: a partial last
     coarse cell)."""
     g, c, x, _ = displaced(d, cell=cell, coarsening=coarsening)
-    u = g.sample(c.dv, x)
+    u = g.sample(c.dv.values, x, c.dv.start)[:, :3]
     assert float(u[:, 0].mean()) == pytest.approx(-d / 0.1, rel=0.05)
     assert float(u[:, 1:].abs().mean()) < 0.01 * d / 0.1
     assert float(u[:, 0].std()) < 0.15 * d / 0.1                    # as a whole, not stretched
@@ -115,7 +115,7 @@ def test_the_correction_causes_little_density_rate_inside_the_fluid():
     g, c, x, v = displaced(0.005)
     p = replace(fluid_box((0.05, 0.05, 0.05), (0.15, 0.15, 0.15), 0.005), x=x)
     nb = neighbours(p)
-    dv = g.sample(c.dv, x)
+    dv = g.sample(c.dv.values, x, c.dv.start)[:, :3]
     rate = density_rate(p, nb, None, dv) / p.rest_density             # (1/rho0) Drho/Dt [1/s]
     speed = float(dv.norm(dim=-1).max())
     radial = (x - x.mean(0)) / float((x - x.mean(0)).norm(dim=-1).max()) * speed

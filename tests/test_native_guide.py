@@ -11,8 +11,10 @@ import base64
 import numpy as np
 import pytest
 import torch
+import torch.nn.functional as F
 
 from sphgraph.nodes.control import guide_grid, guide_solve, guide_track
+from sphgraph.nodes.control.guide_block import Block, hull
 from sphgraph.nodes.control.guide_grid import GuideGrid
 from sphgraph.nodes.control.guide_solve import screened_poisson, screened_poisson_torch
 from sphgraph.nodes.native_build import GUIDE_KERNELS
@@ -186,40 +188,110 @@ def guide_fields(shape, seed):
     return one(), one(), w, (w > 0).float()
 
 
-@pytest.mark.parametrize("shape", [(72, 18, 26), (5, 1, 7), (2, 2, 2)])
+def restrict(f, factor):
+    """avg_pool3d over factor^3 cells, a last partial cell over those it holds (the torch
+    path's restriction, guide_solve.coarsened_screened_poisson)."""
+    if factor == 1:
+        return f
+    return F.avg_pool3d(f[None, None], factor, ceil_mode=True)[0, 0]
+
+
+def prolong(psi, factor, shape):
+    """Trilinear interpolation back to the fine cells (the torch path's)."""
+    if factor == 1:
+        return psi
+    fine = F.interpolate(psi[None, None], scale_factor=factor, mode="trilinear",
+                         align_corners=False)[0, 0]
+    return fine[:shape[0], :shape[1], :shape[2]]
+
+
+def blocks(shape, seed):
+    """lr zero outside an lr box and hr zero outside its block (start, stop), one of them
+    touching the grid's faces, and the whole-grid fields they stand for."""
+    lr, hr, w, s = guide_fields(shape, seed)
+    lr_box = (tuple(n // 4 for n in shape), tuple(max(n // 4 + 1, n - n // 3) for n in shape))
+    start = tuple(n // 3 for n in shape)
+    stop = tuple(max(a + 1, n) for a, n in zip(start, shape))
+    lr = Block.crop(lr, *lr_box).whole(shape)
+    hr_block = Block.crop(hr, start, stop)
+    return lr, lr_box, hr_block, hr_block.whole(shape), w, s
+
+
+@pytest.mark.parametrize("shape", [(72, 18, 26), (5, 1, 7), (2, 2, 2), (31, 12, 9)])
+@pytest.mark.parametrize("factor", [1, 2, 3])
 @pytest.mark.parametrize("rate_x", [0.0, 125.0])
-def test_native_correction_terms_are_the_torch_terms(ext, shape, rate_x):
-    lr, hr, w, s = guide_fields(shape, seed=sum(shape))
+def test_native_correction_terms_are_the_torch_terms(ext, shape, factor, rate_x):
+    """The per-cell terms before the solve, averaged onto the solve's grid (partial coarse
+    cells at the far faces), computed over the work box alone; after it, psi interpolated back,
+    its gradient and the velocity change over the HR block alone: the torch terms over the
+    whole grid, restricted and cropped."""
+    factor = min(factor, *shape)
+    lr, lr_box, block, hr, w, s = blocks(shape, seed=sum(shape) + factor)
+    work = hull(lr_box, (block.start, block.stop))
     a_t, rhs_t, sums_t = guide_solve.sources_torch(lr, hr, w, rate_x)
-    a_n, rhs_n, sums_n = ext.guide_sources(lr, hr, w, rate_x, guide_solve.A_FLOOR,
-                                           guide_grid.PHI_FLOOR, guide_solve.CHI_FULL)
-    assert torch.equal(a_n, a_t)
-    assert torch.allclose(rhs_n, rhs_t, rtol=1e-6, atol=0.0)
+    a_t, rhs_t = restrict(a_t, factor), restrict(rhs_t, factor)
+    a_n, rhs_n, sums_n = ext.guide_sources(lr, block.values, list(block.start), w,
+                                           [*work[0], *work[1]], factor, rate_x,
+                                           guide_solve.A_FLOOR, guide_grid.PHI_FLOOR,
+                                           guide_solve.CHI_FULL)
+    if factor == 1:
+        assert torch.equal(a_n, a_t)
+    assert torch.allclose(a_n, a_t, rtol=1e-6, atol=0.0)
+    assert torch.allclose(rhs_n, rhs_t, rtol=1e-5, atol=1e-6 * float(rhs_t.abs().max()))
     assert sums_n == pytest.approx(sums_t, rel=1e-5)
     grid = GuideGrid((0.0, 0.0, 0.0), 0.0227, shape, 0.0227, None)
-    psi = torch.randn(shape, generator=torch.Generator().manual_seed(7)) * 0.01
+    psi = torch.randn(a_t.shape, generator=torch.Generator().manual_seed(7)) * 0.01
+    crop = (lambda f: Block.crop(f, block.start, block.stop).values)
     for p, speed in [(None, 1.0), (psi, 1e3), (psi, 0.3)]:       # none, unclamped, clamped
-        dv_t, big_t = guide_solve.velocity_torch(grid, lr, hr, w, s, p, 0.4, speed)
-        dv_n, big_n = ext.guide_velocity(lr, hr, w, s, torch.empty(0) if p is None else p,
+        fine = None if p is None else prolong(p, factor, shape)
+        dv_t, gs_t = guide_solve.velocity_torch(grid, lr, hr, w, s, fine, 0.4, speed)
+        dv_n, big_n = ext.guide_velocity(lr, block.values, list(block.start), w, s,
+                                         torch.empty(0) if p is None else p, factor,
                                          grid.cell, 0.4, speed, guide_grid.PHI_FLOOR,
                                          guide_solve.CHI_FULL)
-        assert torch.allclose(dv_n, dv_t, rtol=1e-5, atol=1e-6 * float(dv_t.abs().max()))
-        assert big_n == pytest.approx(big_t, rel=1e-5, abs=1e-12)
+        want = crop(dv_t)
+        assert dv_n.shape == (4, *block.values.shape[1:])
+        assert torch.allclose(dv_n[:3], want, rtol=1e-4,
+                              atol=1e-5 * float(want.abs().max()) + 1e-12)
+        assert torch.equal(dv_n[3], crop(s[None])[0])
+        assert big_n == pytest.approx(float(crop(gs_t[None]).max()), rel=1e-4, abs=1e-12)
     # and it is the correction: where W = 0 and S = 0 nothing changes; the clamp holds
-    assert not bool(dv_n[:, (w == 0) & (s == 0)].any())
+    assert not bool(dv_n[:3, (crop(w[None])[0] == 0) & (crop(s[None])[0] == 0)].any())
     assert big_n <= 0.3 * (1 + 1e-6)
+
+
+def test_a_coarse_cell_beyond_the_fluid_is_the_floor_and_no_source(ext):
+    """Cells outside the work box are not visited: on the solve's grid they hold the mobility
+    floor and no source, the average the torch path makes of them."""
+    shape = (20, 10, 12)
+    lr = torch.zeros(4, *shape)
+    lr[0, 2:5, 2:5, 2:5] = 0.8
+    block = Block(torch.zeros(4, 3, 3, 3), (3, 3, 3))
+    w = torch.ones(shape)
+    a, rhs, sums = ext.guide_sources(lr, block.values, [3, 3, 3], w, [2, 2, 2, 6, 6, 6], 2,
+                                     10.0, guide_solve.A_FLOOR, guide_grid.PHI_FLOOR,
+                                     guide_solve.CHI_FULL)
+    assert a.shape == (10, 5, 6)
+    assert float(a[5:].min()) == float(a[5:].max()) == pytest.approx(guide_solve.A_FLOOR)
+    assert not bool(rhs[5:].any()) and float(rhs[1, 1, 1]) == pytest.approx(-0.8 * 10.0)
+    assert sums[0] == pytest.approx(27 * 0.8, rel=1e-6)       # sum |W e|: the LR fluid alone
+    with pytest.raises(RuntimeError, match="must hold hr's block"):
+        ext.guide_sources(lr, block.values, [3, 3, 3], w, [4, 4, 4, 6, 6, 6], 2, 10.0,
+                          guide_solve.A_FLOOR, guide_grid.PHI_FLOOR, guide_solve.CHI_FULL)
 
 
 def test_native_guide_correction_is_the_torch_correction(ext, monkeypatch):
     shape = (40, 16, 18)
-    lr, hr, w, s = guide_fields(shape, seed=11)
+    lr, lr_box, block, _, w, s = blocks(shape, seed=11)
     grid = GuideGrid((0.0, 0.0, 0.0), 0.0227, shape, 0.0227, None)
-    args = (grid, lr, hr, torch.stack([w, s]), 0.3, 125.0, 0.23, 1.0, 1e-4, 500)
+    args = (grid, lr, lr_box, block, torch.stack([w, s]), 0.3, 125.0, 0.23, 1.0, 1e-4, 500)
     got = guide_solve.guide_correction(*args, coarsening=2)
     monkeypatch.setenv("SPHGRAPH_NATIVE", "0")
     want = guide_solve.guide_correction(*args, coarsening=2)
     assert abs(got.iterations - want.iterations) <= 1 and got.converged and want.converged
-    assert torch.allclose(got.dv, want.dv, rtol=1e-3, atol=1e-4 * float(want.dv.abs().max()))
+    assert got.dv.start == want.dv.start == block.start
+    assert torch.allclose(got.dv.values, want.dv.values, rtol=1e-3,
+                          atol=1e-4 * float(want.dv.values.abs().max()))
     assert got.occupancy_error == pytest.approx(want.occupancy_error, rel=1e-5)
     assert got.velocity_error == pytest.approx(want.velocity_error, rel=1e-5)
     assert got.max_position_speed == pytest.approx(want.max_position_speed, rel=1e-3)
@@ -278,8 +350,14 @@ def test_the_split_kernels_give_the_same_result_at_any_thread_count(ext):
     def run():
         return (grid.smooth(lr), grid.sample(lr, x), ext.hermite(lr, w, hr, s, c),
                 grid.deposit(x, torch.ones_like(x), 0.0323),
-                ext.guide_velocity(lr, hr, w, s, psi, grid.cell, 0.3, 0.5,
-                                   guide_grid.PHI_FLOOR, guide_solve.CHI_FULL)[0])
+                ext.guide_velocity(lr, hr, [0, 0, 0], w, s, psi, 1, grid.cell, 0.3, 0.5,
+                                   guide_grid.PHI_FLOOR, guide_solve.CHI_FULL)[0],
+                ext.guide_velocity(lr, hr[:, 10:80, 5:30], [10, 5, 0], w, s,
+                                   psi[::2, ::2, ::2].contiguous(), 2, grid.cell, 0.3, 0.5,
+                                   guide_grid.PHI_FLOOR, guide_solve.CHI_FULL)[0],
+                *ext.guide_sources(lr, hr, [0, 0, 0], w, [0, 0, 0, *shape], 2, 50.0,
+                                   guide_solve.A_FLOOR, guide_grid.PHI_FLOOR,
+                                   guide_solve.CHI_FULL)[:2])
 
     n = torch.get_num_threads()
     try:

@@ -134,17 +134,18 @@ class Guide(KeyframeController):
         rate_x = 0.0 if q.position_time is None else \
             -math.expm1(-g * elapsed / q.position_time) / elapsed
         lr, k, alpha = self.guide.at(t, p.x.device)
-        hr = grid.fields(p.x, p.v, p.cell_side)
+        hr = grid.fields_block(p.x, p.v, p.cell_side)
         region = self._region(t, p.x.device)
         length = q.reach or 10.0 * grid.sigma
-        c = guide_correction(grid, lr, hr, region, beta, rate_x, length, q.max_speed,
-                             q.solver_tolerance, q.solver_iterations, self.coarsening)
+        c = guide_correction(grid, lr, self.guide.box_at(t), hr, region, beta, rate_x, length,
+                             q.max_speed, q.solver_tolerance, q.solver_iterations,
+                             self.coarsening)
         if self.updates == 0 and c.occupancy_error > MISMATCH:
             raise NodeError(self.id, f"{q.keyframes}: the preview's fluid and this run's differ "
                             f"by {c.occupancy_error:.2f} (occupancy, 0 = same, 2 = disjoint) in "
                             f"the match-point region at t = {t:.6g} s: a guide of another "
                             "scene?", "keyframes")
-        dv = grid.sample(torch.cat([c.dv, region[1:2]]), p.x)
+        dv = grid.sample(c.dv.values, p.x, c.dv.start)
         in_range = dv[:, 3] > 0
         dv = dv[:, :3]
         self.updates += 1

@@ -32,6 +32,7 @@ import torch
 import torch.nn.functional as F
 
 from sphgraph.nodes import native_pairs
+from sphgraph.nodes.control.guide_block import Block, Cells
 from sphgraph.nodes.native_build import GUIDE_KERNELS
 
 TRUNCATE = 3.0        # the Gaussian is cut at TRUNCATE sigma
@@ -214,21 +215,22 @@ class GuideGrid:
         return out.squeeze(0)
 
     def fields(self, x: torch.Tensor, v: torch.Tensor, spacing: float) -> torch.Tensor:
-        """phi and M (4, nx, ny, nz) of particles (x, v) of the given spacing. On the CPU the
-        deposit and the smoothing run over the box of cells the particles' cubes and the
-        smoothing reach (:meth:`reach_box`) and the rest is zero: the same values as over the
-        whole grid (the cells beyond the box hold zeros, which add nothing to a sum), at the
-        box's cost (the obstacle's HR fields at t = 0.3 s, 42 % of the grid: 3.0 -> 2.5 ms)."""
+        """phi and M (4, nx, ny, nz) of particles (x, v) of the given spacing: the
+        :meth:`fields_block` over the whole grid."""
+        return self.fields_block(x, v, spacing).whole(self.shape)
+
+    def fields_block(self, x: torch.Tensor, v: torch.Tensor, spacing: float) -> Block:
+        """phi and M of particles (x, v) of the given spacing over the cells they reach. On the
+        CPU the deposit and the smoothing run over the box of cells the particles' cubes and
+        the smoothing reach (:meth:`reach_box`) and every other cell is zero: the same values
+        as over the whole grid (the cells beyond the box hold zeros, which add nothing to a
+        sum), at the box's cost (the obstacle's HR fields at t = 0.3 s, 42 % of the grid: 3.0
+        -> 2.5 ms); elsewhere the whole grid."""
         xd = self._inside_walls(x, spacing)
         native = x.device.type == "cpu" and native_kernels() is not None
         box = self.reach_box(xd, spacing, inside=True) if native else None
         f = self.smooth(self._deposit(xd, v, spacing, box))
-        if box is None:
-            return f
-        out = torch.zeros((4, *self.shape), dtype=torch.float32)
-        (i, j, k), (a, b, c) = box
-        out[:, i:i + a, j:j + b, k:k + c] = f
-        return out
+        return Block(f) if box is None else Block(f, tuple(box[0]))
 
     def reach_box(self, x: torch.Tensor, spacing: float, inside: bool = False):
         """((i0, j0, k0), (n0, n1, n2)): the cells that particles x (cubes of side ``spacing``,
@@ -238,7 +240,7 @@ class GuideGrid:
         if x.shape[0] == 0:
             return None
         xd = x if inside else self._inside_walls(x, spacing)
-        lo_x, hi_x = torch.stack([xd.amin(0), xd.amax(0)]).double().tolist()
+        lo_x, hi_x = (b.double().tolist() for b in torch.aminmax(xd, dim=0))
         w = spacing / self.cell
         r = int(math.ceil(TRUNCATE * self.sigma / self.cell))     # the taps' radius
         start, size = [], []
@@ -253,23 +255,25 @@ class GuideGrid:
         return None if tuple(size) == tuple(self.shape) else (tuple(start), tuple(size))
 
     # -- grid -> particles --------------------------------------------------------------------
-    def sample(self, f: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
-        """Trilinear values (N, C) of cell-centred fields f (C, nx, ny, nz) at points x (N, 3);
-        the fields fall to zero over the half cell beyond the outermost centres. On the CPU the
-        native kernel (``native_guide.cpp``, float32 rounding apart), else
-        :meth:`sample_torch`."""
+    def sample(self, f: torch.Tensor, x: torch.Tensor, start: Cells = (0, 0, 0)) -> torch.Tensor:
+        """Trilinear values (N, C) of cell-centred fields f (C, n0, n1, n2) over the cells
+        from ``start`` (the whole grid by default) at points x (N, 3); the fields fall to zero
+        over the half cell beyond the outermost centres. On the CPU the native kernel
+        (``native_guide.cpp``, float32 rounding apart), else :meth:`sample_torch`."""
         ext = native_kernels() if f.device.type == "cpu" else None
+        lo = [a + i * self.cell for a, i in zip(self.lo, start)]
         if ext is None or f.dtype != torch.float32:
-            return self.sample_torch(f, x)
-        return ext.sample(f.contiguous(), x.to(torch.float32).contiguous(), list(self.lo),
-                          float(self.cell))
+            return self.sample_torch(f, x, lo)
+        return ext.sample(f.contiguous(), x.to(torch.float32).contiguous(), lo, float(self.cell))
 
-    def sample_torch(self, f: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
-        """:meth:`sample` by ``grid_sample`` (any device; the native kernel's reference)."""
+    def sample_torch(self, f: torch.Tensor, x: torch.Tensor, lo=None) -> torch.Tensor:
+        """:meth:`sample` by ``grid_sample`` (any device; the native kernel's reference), the
+        fields' first cell's corner at ``lo`` (the grid's by default)."""
         if x.shape[0] == 0:
             return torch.zeros((0, f.shape[0]), dtype=f.dtype, device=f.device)
-        lo = torch.tensor(self.lo, dtype=torch.float32, device=x.device) + 0.5 * self.cell
-        n = torch.tensor(self.shape, dtype=torch.float32, device=x.device)
+        lo = torch.tensor(self.lo if lo is None else lo, dtype=torch.float32,
+                          device=x.device) + 0.5 * self.cell
+        n = torch.tensor(f.shape[1:], dtype=torch.float32, device=x.device)
         span = (n - 1).clamp_min(1) * self.cell
         g = 2.0 * (x.float() - lo) / span - 1.0                  # (N, 3), -1 .. 1 over centres
         g = torch.where(n > 1, g, torch.zeros_like(g))

@@ -38,6 +38,12 @@ cell, psi interpolated back trilinearly): psi is screened over L, many cells, an
 the scale of a coarse cell; the fields, the velocity term and the gradient stay on the fine
 grid. On the obstacle dam break (docs/control.md) the solve at the preview's spacing keeps
 the fine grid's closeness (2.10x against 2.12x) for an eighth of the cells.
+
+Where the fluid is: outside the cells either run's fluid reaches (the preview frame's stored
+box, the HR particles' reach) both fields are zero, so a has its floor and there is no source;
+and the velocity change is needed only where the HR particles are. On the CPU the per-cell
+passes visit those cells alone (:func:`guide_correction`); the solve still spans the whole
+grid, since psi reaches beyond the fluid by about L.
 """
 from __future__ import annotations
 
@@ -47,6 +53,7 @@ from dataclasses import dataclass
 import torch
 import torch.nn.functional as F
 
+from sphgraph.nodes.control.guide_block import Block, hull
 from sphgraph.nodes.control.guide_grid import PHI_FLOOR, GuideGrid, magnitude, native_kernels
 
 A_FLOOR = 0.02        # mobility of empty cells, as a volume fraction
@@ -166,8 +173,8 @@ def low_pass_velocity(f: torch.Tensor) -> torch.Tensor:
 
 @dataclass
 class GuideCorrection:
-    dv: torch.Tensor          # (3, nx, ny, nz) the velocity change of one update [m/s]
-    max_position_speed: float  # the largest |g| S [m/s] (g after its clamp, before beta)
+    dv: Block                 # (4, ...) the velocity change of one update [m/s], then S
+    max_position_speed: float  # the largest |g| S [m/s] over dv's cells (g clamped, no beta)
     occupancy_error: float    # sum W |e| / sum W phi_LR
     velocity_error: float     # sum W chi phi_HR |u_LR - u_HR| / sum W chi phi_HR [m/s]
     iterations: int
@@ -193,9 +200,10 @@ def sources_torch(lr: torch.Tensor, hr: torch.Tensor, w: torch.Tensor,
 
 def velocity_torch(grid: GuideGrid, lr: torch.Tensor, hr: torch.Tensor, w: torch.Tensor,
                    s: torch.Tensor, psi: torch.Tensor | None, beta: float,
-                   max_speed: float) -> tuple[torch.Tensor, float]:
+                   max_speed: float) -> tuple[torch.Tensor, torch.Tensor]:
     """dv = beta [W chi (u_LR - u_HR) + S g] with g = grad psi clamped to ``max_speed`` (none
-    without psi), and the largest |g| S: the torch body of the native ``guide_velocity``."""
+    without psi), and |g| S, over the whole grid: the torch body of the native
+    ``guide_velocity``."""
     du = low_pass_velocity(lr) - low_pass_velocity(hr)
     chi = (lr[0] / CHI_FULL).clamp(0.0, 1.0)
     g = torch.zeros_like(du)
@@ -204,43 +212,68 @@ def velocity_torch(grid: GuideGrid, lr: torch.Tensor, hr: torch.Tensor, w: torch
         speed = magnitude(g, 0, keepdim=True)
         g = g * torch.where(speed > max_speed, max_speed / speed.clamp_min(1e-30),
                             torch.ones_like(speed))
-    largest = float((magnitude(g, 0) * s).max()) if g.numel() else 0.0
-    return beta * (w * chi * du + s * g), largest
+    return beta * (w * chi * du + s * g), magnitude(g, 0) * s
 
 
-def guide_correction(grid: GuideGrid, lr: torch.Tensor, hr: torch.Tensor, region: torch.Tensor,
+def guide_correction(grid: GuideGrid, lr: torch.Tensor, lr_box, hr: Block, region: torch.Tensor,
                      beta: float, rate_x: float, length: float, max_speed: float,
                      tolerance: float, max_iterations: int,
                      coarsening: int = 1) -> GuideCorrection:
-    """The grid correction of one update (module docstring). ``lr``/``hr``: (4, nx, ny, nz)
-    smoothed fields; ``region``: (W, S); ``beta``: the velocity term's fraction for this update
-    (0 .. 1); ``rate_x`` = 1 / tau_x [1/s] (0: no position term); ``max_speed`` clamps |g|;
-    ``coarsening``: the position term's solve on the grid coarsened by this whole factor.
+    """The grid correction of one update (module docstring). ``lr``: (4, nx, ny, nz) the
+    preview's smoothed fields, zero outside the cells ``lr_box`` = (start, stop); ``hr``: the
+    HR run's (:meth:`GuideGrid.fields_block`); ``region``: (W, S); ``beta``: the velocity
+    term's fraction for this update (0 .. 1); ``rate_x`` = 1 / tau_x [1/s] (0: no position
+    term); ``max_speed`` clamps |g|; ``coarsening``: the position term's solve on the grid
+    coarsened by this whole factor. The velocity change (and S) comes back over hr's block:
+    the cells where the HR particles are.
 
-    The per-cell terms before and after the solve are two passes of the native kernels on the
-    CPU (``native_guide.cpp``: the torch bodies :func:`sources_torch` and
-    :func:`velocity_torch` as some forty tensor operations over the grid cost 12 ms an update
-    on the obstacle's 260 000 cells; float32 rounding apart, tests/test_native_guide.py)."""
+    On the CPU three native calls (``native_guide.cpp``): the per-cell terms before the solve,
+    averaged onto the solve's grid as they are made, over the cells either run's fluid
+    reaches (a constant mobility and no source elsewhere); the solve; psi interpolated back,
+    its gradient and the velocity change, over hr's block alone. The torch path
+    (:func:`sources_torch`, :func:`coarsened_screened_poisson`, :func:`velocity_torch`, some
+    forty tensor operations over the whole grid: 12 ms an update on the obstacle's 260 000
+    cells) is their reference, float32 rounding apart (tests/test_native_guide.py)."""
     ext = native_kernels() if lr.device.type == "cpu" else None
-    lr, hr = lr.float().contiguous(), hr.float().contiguous()
+    lr = lr.float().contiguous()
     w, s = region[0].float().contiguous(), region[1].float().contiguous()
-    if ext is not None:
-        a, rhs, sums = ext.guide_sources(lr, hr, w, float(rate_x), A_FLOOR, PHI_FLOOR, CHI_FULL)
-    else:
-        a, rhs, sums = sources_torch(lr, hr, w, rate_x)
-    occ_sum, ref, wsum, verr_sum = sums
-    occ = occ_sum / ref if ref > 0 else 0.0
-    verr = verr_sum / wsum if wsum > 0 else 0.0
+    factor = max(1, min(coarsening, *grid.shape))
+    if ext is None:
+        return _correction_torch(grid, lr, hr, w, s, beta, rate_x, length, max_speed, tolerance,
+                                 max_iterations, factor)
+    values, start = hr.values.float().contiguous(), list(hr.start)
+    work = hull(tuple(lr_box), (hr.start, hr.stop))
+    a, rhs, sums = ext.guide_sources(lr, values, start, w, [*work[0], *work[1]], factor,
+                                     float(rate_x), A_FLOOR, PHI_FLOOR, CHI_FULL)
     psi, it, res, conv = None, 0, 0.0, True
     if rate_x > 0:
-        sol = coarsened_screened_poisson(a, rhs, grid.cell, coarsening, length, tolerance,
+        sol = screened_poisson(a, rhs, grid.cell * factor, length, tolerance, max_iterations)
+        psi, it, res, conv = sol.psi, sol.iterations, sol.residual, sol.converged
+    dv, largest = ext.guide_velocity(lr, values, start, w, s,
+                                     torch.empty(0) if psi is None else psi, factor,
+                                     float(grid.cell), float(beta), float(max_speed),
+                                     PHI_FLOOR, CHI_FULL)
+    return GuideCorrection(Block(dv, hr.start), largest, *_ratios(sums), it, res, conv)
+
+
+def _ratios(sums: list[float]) -> tuple[float, float]:
+    """(occupancy error, velocity error) of the update's log from its four sums."""
+    occ_sum, ref, wsum, verr_sum = sums
+    return occ_sum / ref if ref > 0 else 0.0, verr_sum / wsum if wsum > 0 else 0.0
+
+
+def _correction_torch(grid, lr, hr, w, s, beta, rate_x, length, max_speed, tolerance,
+                      max_iterations, factor) -> GuideCorrection:
+    """:func:`guide_correction` as torch operations over the whole grid (any device)."""
+    hrw = hr.whole(grid.shape).float()
+    a, rhs, sums = sources_torch(lr, hrw, w, rate_x)
+    psi, it, res, conv = None, 0, 0.0, True
+    if rate_x > 0:
+        sol = coarsened_screened_poisson(a, rhs, grid.cell, factor, length, tolerance,
                                          max_iterations)
         psi, it, res, conv = sol.psi, sol.iterations, sol.residual, sol.converged
-    if ext is not None:
-        empty = torch.empty(0, dtype=torch.float32)
-        dv, largest = ext.guide_velocity(lr, hr, w, s, empty if psi is None else psi,
-                                         float(grid.cell), float(beta), float(max_speed),
-                                         PHI_FLOOR, CHI_FULL)
-    else:
-        dv, largest = velocity_torch(grid, lr, hr, w, s, psi, beta, max_speed)
-    return GuideCorrection(dv, largest, occ, verr, it, res, conv)
+    dv, gs = velocity_torch(grid, lr, hrw, w, s, psi, beta, max_speed)
+    block = Block.crop(torch.cat([dv, s.unsqueeze(0)]), hr.start, hr.stop)
+    inside = Block.crop(gs.unsqueeze(0), hr.start, hr.stop).values
+    largest = float(inside.max()) if inside.numel() else 0.0
+    return GuideCorrection(block, largest, *_ratios(sums), it, res, conv)

@@ -35,6 +35,7 @@ from dataclasses import dataclass, field
 
 import torch
 
+from sphgraph.nodes.control.guide_block import hull
 from sphgraph.nodes.control.guide_grid import GuideGrid, decode, encode, native_kernels
 from sphgraph.nodes.topics import GUIDE_TOPIC
 
@@ -175,19 +176,26 @@ class GuideTrack:
         self._decoded[i] = entry
         return entry
 
+    def _span(self, t: float) -> tuple[int, float, list[int]]:
+        """(k, alpha, the frames the fields at t are made of) as :meth:`at` takes them."""
+        last = len(self.times) - 1
+        k = bisect.bisect_left(self.times, t - 1e-9 * max(1.0, abs(t)))
+        if k <= 0 or k > last:
+            return min(max(k, 0), last), 0.0, [min(max(k, 0), last)]
+        t0, t1 = self.times[k - 1], self.times[k]
+        alpha = min(max((t1 - t) / (t1 - t0), 0.0), 1.0)
+        if alpha == 0.0 or alpha == 1.0:
+            return k, alpha, [k if alpha == 0.0 else k - 1]
+        return k, alpha, [k - 1, k]
+
     def at(self, t: float, device) -> tuple[torch.Tensor, int, float]:
         """(fields at t, k, alpha) for t_{k-1} < t <= t_k, alpha = (t_k - t) / (t_k - t_{k-1})
         as in blended matching, interpolated as in the module docstring; the first or last
         frame outside their span."""
-        k = bisect.bisect_left(self.times, t - 1e-9 * max(1.0, abs(t)))
-        if k <= 0:
-            return self.frame(0).to(device), 0, 0.0
-        if k >= len(self.times):
-            return self.frame(len(self.times) - 1).to(device), len(self.times) - 1, 0.0
+        k, alpha, frames = self._span(t)
+        if len(frames) == 1:
+            return self.frame(frames[0]).to(device), k, alpha
         t0, t1 = self.times[k - 1], self.times[k]
-        alpha = min(max((t1 - t) / (t1 - t0), 0.0), 1.0)
-        if alpha == 0.0 or alpha == 1.0:
-            return self.frame(k if alpha == 0.0 else k - 1).to(device), k, alpha
         (f0, r0), (f1, r1) = self._frame(k - 1), self._frame(k)
         f0, f1, r0, r1 = f0.to(device), f1.to(device), r0.to(device), r1.to(device)
         s, h = 1.0 - alpha, t1 - t0
@@ -198,6 +206,29 @@ class GuideTrack:
         if ext is not None:     # one pass instead of ten tensor operations (bit for bit)
             return ext.hermite(f0, r0, f1, r1, coefficients), k, alpha
         return hermite_torch(f0, r0, f1, r1, coefficients), k, alpha
+
+    def box_at(self, t: float) -> tuple[tuple[int, ...], tuple[int, ...]]:
+        """(start, stop): the cells outside which the fields :meth:`at` gives for t are zero:
+        a frame's stored box; between two frames both boxes and a cell around them (the
+        Hermite form's d phi / dt = -div M reaches a cell beyond M); the whole grid for a
+        frame stored whole."""
+        shape = self.grid.shape
+        frames = self._span(t)[2]
+        boxes = []
+        for i in frames:
+            try:
+                b = _box(self.messages[i], shape)
+            except (TypeError, ValueError) as e:
+                raise ValueError(f"guide frame {i} (t = {self.times[i]:.6g} s): malformed "
+                                 f"({e})") from None
+            if b is None:
+                return (0, 0, 0), tuple(shape)
+            boxes.append((tuple(b[:3]), tuple(b[3:])))
+        lo, hi = hull(*boxes)
+        if len(frames) == 1:
+            return lo, hi
+        return (tuple(max(a - 1, 0) for a in lo),
+                tuple(min(b + 1, n) for b, n in zip(hi, shape)))
 
     def divergence(self, m: torch.Tensor) -> torch.Tensor:
         """div M (nx, ny, nz) by central differences (one-sided at the faces)."""

@@ -37,61 +37,84 @@ int64_t grain(int64_t cost) { return std::max<int64_t>(1, 32768 / std::max<int64
 
 // A = -div(a grad) + a / L^2 on the cells, in gather form: (A p)_c = kappa_c p_c +
 // sum over the six faces of c of w_face (p_c - p_neighbour), w = a_face / h^2 and 0 where the
-// face is the grid's edge (Neumann). The coefficients are stored per cell and direction and
-// the vectors are padded by one x-slab of zeros on each side, so the loop has no branches.
+// face is the grid's edge (Neumann). The coefficient of each cell's upper face along each
+// axis is stored (the lower face's is the neighbour's upper one), and the coefficient arrays
+// and the vectors are padded by one x-slab of zeros on each side, so the loop has no branches.
 struct Operator {
   int64_t n, sx, sy;
-  std::vector<float> kappa, diag, wxp, wxm, wyp, wym, wzp, wzm;
+  std::vector<float> kappa, diag, wx, wy, wz;   // wx, wy, wz: n cells between two pads
 
   Operator(const float* a, int64_t nx, int64_t ny, int64_t nz, double cell, double length)
-      : n(nx * ny * nz), sx(ny * nz), sy(nz), kappa(n), diag(n), wxp(n, 0.f), wxm(n, 0.f),
-        wyp(n, 0.f), wym(n, 0.f), wzp(n, 0.f), wzm(n, 0.f) {
+      : n(nx * ny * nz), sx(ny * nz), sy(nz), kappa(n), diag(n), wx(n + 2 * sx, 0.f),
+        wy(n + 2 * sx, 0.f), wz(n + 2 * sx, 0.f) {
     const float inv_l2 = static_cast<float>(1.0 / (length * length));
     const float h2 = static_cast<float>(cell * cell);
+    float *X = wx.data() + sx, *Y = wy.data() + sx, *Z = wz.data() + sx;
     for (int64_t i = 0; i < nx; ++i)
       for (int64_t j = 0; j < ny; ++j)
         for (int64_t k = 0; k < nz; ++k) {
           const int64_t c = i * sx + j * sy + k;
           kappa[c] = a[c] * inv_l2;
-          if (i + 1 < nx) wxp[c] = wxm[c + sx] = (0.5f * (a[c + sx] + a[c])) / h2;
-          if (j + 1 < ny) wyp[c] = wym[c + sy] = (0.5f * (a[c + sy] + a[c])) / h2;
-          if (k + 1 < nz) wzp[c] = wzm[c + 1] = (0.5f * (a[c + 1] + a[c])) / h2;
+          if (i + 1 < nx) X[c] = (0.5f * (a[c + sx] + a[c])) / h2;
+          if (j + 1 < ny) Y[c] = (0.5f * (a[c + sy] + a[c])) / h2;
+          if (k + 1 < nz) Z[c] = (0.5f * (a[c + 1] + a[c])) / h2;
         }
     for (int64_t c = 0; c < n; ++c)
-      diag[c] = kappa[c] + ((wxp[c] + wxm[c]) + (wyp[c] + wym[c])) + (wzp[c] + wzm[c]);
+      diag[c] = kappa[c] + ((X[c] + X[c - sx]) + (Y[c] + Y[c - sy])) + (Z[c] + Z[c - 1]);
   }
 
   int64_t pad() const { return sx; }
 
-  // out = A p; p points into a buffer with pad() zeros before and after its n cells
-  void apply(const float* __restrict p, float* __restrict out) const {
-    const float *kp = kappa.data(), *xp = wxp.data(), *xm = wxm.data(), *yp = wyp.data(),
-                *ym = wym.data(), *zp = wzp.data(), *zm = wzm.data();
+  // out = A p over cells [b, e); p points into a buffer with pad() zeros before and after
+  // its n cells
+  void apply(const float* __restrict p, float* __restrict out, int64_t b, int64_t e) const {
+    const float *kp = kappa.data(), *X = wx.data() + sx, *Y = wy.data() + sx,
+                *Z = wz.data() + sx;
     const int64_t Sx = sx, Sy = sy;
-    for (int64_t c = 0; c < n; ++c) {
+    for (int64_t c = b; c < e; ++c) {
       const float pc = p[c];
-      out[c] = kp[c] * pc + ((xp[c] * (pc - p[c + Sx]) + xm[c] * (pc - p[c - Sx]))
-                             + (yp[c] * (pc - p[c + Sy]) + ym[c] * (pc - p[c - Sy]))
-                             + (zp[c] * (pc - p[c + 1]) + zm[c] * (pc - p[c - 1])));
+      out[c] = kp[c] * pc + ((X[c] * (pc - p[c + Sx]) + X[c - Sx] * (pc - p[c - Sx]))
+                             + (Y[c] * (pc - p[c + Sy]) + Y[c - Sy] * (pc - p[c - Sy]))
+                             + (Z[c] * (pc - p[c + 1]) + Z[c - 1] * (pc - p[c - 1])));
     }
   }
 };
 
-// sum of u w (float32 products) in float64, four partial sums in a fixed order
-double dot(const float* u, const float* w, int64_t n) {
+// sum of u w (float32 products) in float64 over [b, e), four partial sums in a fixed order
+double dot(const float* u, const float* w, int64_t b, int64_t e) {
   double s0 = 0.0, s1 = 0.0, s2 = 0.0, s3 = 0.0;
-  int64_t c = 0;
-  for (; c + 4 <= n; c += 4) {
+  int64_t c = b;
+  for (; c + 4 <= e; c += 4) {
     s0 += static_cast<double>(u[c] * w[c]);
     s1 += static_cast<double>(u[c + 1] * w[c + 1]);
     s2 += static_cast<double>(u[c + 2] * w[c + 2]);
     s3 += static_cast<double>(u[c + 3] * w[c + 3]);
   }
-  for (; c < n; ++c) s0 += static_cast<double>(u[c] * w[c]);
+  for (; c < e; ++c) s0 += static_cast<double>(u[c] * w[c]);
   return (s0 + s1) + (s2 + s3);
 }
 
+// The cells in fixed blocks: each pass of the solve runs its blocks on torch's threads and
+// its sums per block, added in block order, so the result is the same at any thread count.
+constexpr int64_t SOLVE_BLOCK = 8192;
+
+template <int K, typename F>
+std::array<double, K> blocked(int64_t n, F&& body) {
+  const int64_t blocks = (n + SOLVE_BLOCK - 1) / SOLVE_BLOCK;
+  std::vector<std::array<double, K>> part(blocks);
+  at::parallel_for(0, blocks, 1, [&](int64_t bb, int64_t be) {
+    for (int64_t q = bb; q < be; ++q)
+      part[q] = body(q * SOLVE_BLOCK, std::min(n, (q + 1) * SOLVE_BLOCK));
+  });
+  std::array<double, K> total{};
+  for (const auto& s : part)
+    for (int k = 0; k < K; ++k) total[k] += s[k];
+  return total;
+}
+
 // (psi, iterations, residual |r| / |b|) for div(a grad psi) - (a / length^2) psi = rhs.
+// Three passes an iteration: A p with p.Ap; x and r updated with r.r, z = r / diag and r.z;
+// p updated.
 std::tuple<Tensor, int64_t, double> screened_poisson(Tensor a, Tensor rhs, double cell,
                                                      double length, double tolerance,
                                                      int64_t max_iterations) {
@@ -105,33 +128,50 @@ std::tuple<Tensor, int64_t, double> screened_poisson(Tensor a, Tensor rhs, doubl
   const Operator A(a.data_ptr<float>(), nx, ny, nz, cell, length);
   const int64_t n = A.n;
   Tensor psi = torch::zeros_like(a);
-  float* x = psi.data_ptr<float>();
-  const float* f = rhs.data_ptr<float>();
-  std::vector<float> r(n), z(n), pbuf(n + 2 * A.pad(), 0.f), ap(n);
-  float* p = pbuf.data() + A.pad();
-  for (int64_t c = 0; c < n; ++c) r[c] = -f[c];
-  const double bnorm = std::sqrt(dot(r.data(), r.data(), n));
+  float* __restrict x = psi.data_ptr<float>();
+  const float* __restrict f = rhs.data_ptr<float>();
+  std::vector<float> rv(n), zv(n), pbuf(n + 2 * A.pad(), 0.f), apv(n);
+  float* __restrict r = rv.data();
+  float* __restrict z = zv.data();
+  float* __restrict ap = apv.data();
+  float* __restrict p = pbuf.data() + A.pad();
+  const float* __restrict diag = A.diag.data();
+  const auto start = blocked<2>(n, [=](int64_t b, int64_t e) {
+    for (int64_t c = b; c < e; ++c) {
+      r[c] = -f[c];
+      z[c] = r[c] / diag[c];
+      p[c] = z[c];
+    }
+    return std::array<double, 2>{dot(r, r, b, e), dot(r, z, b, e)};
+  });
+  const double bnorm = std::sqrt(start[0]);
   if (bnorm == 0.0) return {psi, 0, 0.0};
-  for (int64_t c = 0; c < n; ++c) z[c] = r[c] / A.diag[c];
-  std::copy(z.begin(), z.end(), p);
-  double rz = dot(r.data(), z.data(), n);
+  double rz = start[1];
   int64_t it = 0;
   double res = 1.0;
   while (it < max_iterations) {
-    A.apply(p, ap.data());
-    const float alpha = static_cast<float>(rz / dot(p, ap.data(), n));
-    for (int64_t c = 0; c < n; ++c) {
-      x[c] += alpha * p[c];
-      r[c] -= alpha * ap[c];
-    }
+    const double pap = blocked<1>(n, [&A, p, ap](int64_t b, int64_t e) {
+      A.apply(p, ap, b, e);
+      return std::array<double, 1>{dot(p, ap, b, e)};
+    })[0];
+    const float alpha = static_cast<float>(rz / pap);
+    const auto sums = blocked<2>(n, [=](int64_t b, int64_t e) {
+      for (int64_t c = b; c < e; ++c) {
+        x[c] += alpha * p[c];
+        r[c] -= alpha * ap[c];
+      }
+      for (int64_t c = b; c < e; ++c) z[c] = r[c] / diag[c];
+      return std::array<double, 2>{dot(r, r, b, e), dot(r, z, b, e)};
+    });
     ++it;
-    res = std::sqrt(dot(r.data(), r.data(), n)) / bnorm;
+    res = std::sqrt(sums[0]) / bnorm;
     if (res <= tolerance) break;
-    for (int64_t c = 0; c < n; ++c) z[c] = r[c] / A.diag[c];
-    const double rz_new = dot(r.data(), z.data(), n);
-    const float beta = static_cast<float>(rz_new / rz);
-    for (int64_t c = 0; c < n; ++c) p[c] = z[c] + beta * p[c];
-    rz = rz_new;
+    const float beta = static_cast<float>(sums[1] / rz);
+    blocked<0>(n, [=](int64_t b, int64_t e) {
+      for (int64_t c = b; c < e; ++c) p[c] = z[c] + beta * p[c];
+      return std::array<double, 0>{};
+    });
+    rz = sums[1];
   }
   return {psi, it, res};
 }
@@ -250,15 +290,18 @@ Tensor smooth(Tensor f, Tensor taps) {
     } else {
       // each z line copied between r zeros on either side
       const int64_t lines = C * n[0] * n[1];
+      // (each output's taps added in tap order, from zero: a sum per output, the taps in the
+      // outer loop so that the outputs are added to side by side)
       at::parallel_for(0, lines, grain(len * (2 * r + 1)), [&](int64_t b, int64_t e) {
         std::vector<float> line(len + 2 * r, 0.0f);
         for (int64_t l = b; l < e; ++l) {
           std::copy(in + l * len, in + (l + 1) * len, line.begin() + r);
-          float* dp = out + l * len;
-          for (int64_t p = 0; p < len; ++p) {
-            float acc = 0.0f;
-            for (int64_t t = 0; t <= 2 * r; ++t) acc += g[t] * line[p + t];
-            dp[p] = acc;
+          float* __restrict dp = out + l * len;
+          const float* __restrict lp = line.data();
+          std::fill(dp, dp + len, 0.0f);
+          for (int64_t t = 0; t <= 2 * r; ++t) {
+            const float gt = g[t];
+            for (int64_t p = 0; p < len; ++p) dp[p] += gt * lp[p + t];
           }
         }
       });
@@ -321,55 +364,299 @@ Tensor sample(Tensor f, Tensor x, std::vector<double> lo, double cell) {
   return out;
 }
 
-// u = M / phi where phi >= floor, else 0 (guide_solve.low_pass_velocity), component a of
-// fields f (4, n) at cell c
-inline float low_pass(const float* f, int64_t n, int64_t c, int a, float floor) {
-  const float phi = f[c];
-  return phi >= floor ? f[(a + 1) * n + c] / std::max(phi, floor) : 0.0f;
+// u = M / phi where phi >= floor, else 0 (guide_solve.low_pass_velocity): a cell's
+// low-pass velocity component from its phi and momentum component m
+inline float low_pass(float phi, float m, float floor) {
+  return phi >= floor ? m / std::max(phi, floor) : 0.0f;
 }
 
-// The position term's data of one update (guide_solve.guide_correction): the mobility
-// a = max((phi_HR + phi_LR) / 2, a_floor), the source W e rate_x with e = phi_HR - phi_LR, and
-// the sums of the update's log: sum |W e|, sum W phi_LR, sum W chi phi_HR and
-// sum W chi phi_HR |u_LR - u_HR| (float64, in cell order). lr, hr: (4, nx, ny, nz); w: the
-// region's weights (nx, ny, nz); all float32.
-std::tuple<Tensor, Tensor, std::vector<double>> guide_sources(Tensor lr, Tensor hr, Tensor w,
-                                                              double rate_x, double a_floor,
-                                                              double phi_floor,
-                                                              double chi_full) {
-  TORCH_CHECK(lr.dim() == 4 && lr.size(0) == 4 && lr.sizes() == hr.sizes(),
+// Cells [lo, hi) per axis of a grid: the box a block of fields covers, or the cells outside
+// which a field is zero.
+struct Box {
+  int64_t lo[3], hi[3];
+  bool holds(int64_t i, int64_t j, int64_t k) const {
+    return lo[0] <= i && i < hi[0] && lo[1] <= j && j < hi[1] && lo[2] <= k && k < hi[2];
+  }
+  int64_t size(int a) const { return hi[a] - lo[a]; }
+};
+
+// the box of a block (C, n0, n1, n2) starting at cell ``start`` (three values) of a grid
+// (nx, ny, nz), checked to lie in it
+Box block_box(const Tensor& block, const std::vector<int64_t>& start, const int64_t* n) {
+  TORCH_CHECK(start.size() == 3, "start: three values");
+  Box b{};
+  for (int a = 0; a < 3; ++a) {
+    b.lo[a] = start[a];
+    b.hi[a] = start[a] + block.size(a + 1);
+    TORCH_CHECK(0 <= b.lo[a] && b.hi[a] <= n[a], "block: cells outside the grid");
+  }
+  return b;
+}
+
+// the box (i0, j0, k0, i1, j1, k1) of a grid n, checked to lie in it
+Box cells_box(const std::vector<int64_t>& v, const int64_t* n) {
+  TORCH_CHECK(v.size() == 6, "box: (i0, j0, k0, i1, j1, k1)");
+  Box b{};
+  for (int a = 0; a < 3; ++a) {
+    b.lo[a] = v[a];
+    b.hi[a] = v[3 + a];
+    TORCH_CHECK(0 <= b.lo[a] && b.lo[a] <= b.hi[a] && b.hi[a] <= n[a],
+                "box: cells outside the grid");
+  }
+  return b;
+}
+
+// The position term's data of one update (guide_solve.guide_correction), on the solve's grid:
+// per fine cell the mobility a = max((phi_HR + phi_LR) / 2, a_floor) and the source
+// W e rate_x with e = phi_HR - phi_LR, averaged over each coarse cell of ``factor``^3 fine
+// cells (a last, partial one over the fine cells it holds: avg_pool3d with ceil_mode; factor 1
+// is the fine grid itself), and the sums of the update's log over the fine cells: sum |W e|,
+// sum W phi_LR, sum W chi phi_HR and sum W chi phi_HR |u_LR - u_HR| (float64; per coarse x
+// plane, then over the planes in order: the same at any thread count). lr: (4, nx, ny, nz);
+// hr: (4, n0, n1, n2), the HR fields over the cells from ``hr_start`` (zero elsewhere); w:
+// the region's weights (nx, ny, nz); all float32. ``work`` (i0, j0, k0, i1, j1, k1): a box
+// holding hr's and outside which lr is zero: a fine cell outside it has a = a_floor and no
+// source, a coarse cell wholly outside it is not visited.
+std::tuple<Tensor, Tensor, std::vector<double>> guide_sources(
+    Tensor lr, Tensor hr, std::vector<int64_t> hr_start, Tensor w, std::vector<int64_t> work,
+    int64_t factor, double rate_x, double a_floor, double phi_floor, double chi_full) {
+  TORCH_CHECK(lr.dim() == 4 && lr.size(0) == 4 && hr.dim() == 4 && hr.size(0) == 4,
               "lr, hr: (4, nx, ny, nz)");
   TORCH_CHECK(w.dim() == 3 && w.sizes() == lr.sizes().slice(1), "w: (nx, ny, nz)");
   TORCH_CHECK(lr.scalar_type() == torch::kFloat && hr.scalar_type() == torch::kFloat &&
               w.scalar_type() == torch::kFloat, "float32 fields");
+  TORCH_CHECK(factor >= 1, "factor: at least 1");
   lr = lr.contiguous();
   hr = hr.contiguous();
   w = w.contiguous();
-  const int64_t n = w.numel();
-  Tensor a = torch::empty_like(w), rhs = torch::empty_like(w);
+  const int64_t n[3] = {w.size(0), w.size(1), w.size(2)}, cells = w.numel();
+  const Box hb = block_box(hr, hr_start, n), wb = cells_box(work, n);
+  for (int a = 0; a < 3; ++a)
+    TORCH_CHECK(hb.size(a) == 0 || (wb.lo[a] <= hb.lo[a] && hb.hi[a] <= wb.hi[a]),
+                "work: must hold hr's block");
+  const int64_t hcells = hr.size(1) * hr.size(2) * hr.size(3);
+  int64_t m[3];
+  for (int a = 0; a < 3; ++a) m[a] = (n[a] + factor - 1) / factor;
+  Tensor a = torch::empty({m[0], m[1], m[2]}, w.options()), rhs = torch::empty_like(a);
   const float *L = lr.data_ptr<float>(), *H = hr.data_ptr<float>(), *W = w.data_ptr<float>();
   float *A = a.data_ptr<float>(), *R = rhs.data_ptr<float>();
   const float fa = static_cast<float>(a_floor), fl = static_cast<float>(phi_floor);
   const float fchi = static_cast<float>(chi_full), rate = static_cast<float>(rate_x);
-  double occ = 0.0, ref = 0.0, wsum = 0.0, verr = 0.0;
-  for (int64_t c = 0; c < n; ++c) {
-    const float pl = L[c], ph = H[c], wc = W[c];
-    A[c] = std::max(0.5f * (ph + pl), fa);
-    const float we = wc * (ph - pl);
-    R[c] = we * rate;
-    occ += std::fabs(we);
-    ref += static_cast<double>(wc * pl);
-    const float chi = std::min(std::max(pl / fchi, 0.0f), 1.0f);
-    const float wv = (wc * chi) * ph;
-    float du2 = 0.0f;
-    for (int k = 0; k < 3; ++k) {
-      const float du = low_pass(L, n, c, k, fl) - low_pass(H, n, c, k, fl);
-      du2 += du * du;
-    }
-    wsum += wv;
-    verr += static_cast<double>(wv * std::sqrt(du2));
+  std::vector<std::array<double, 4>> plane_sums(m[0], {0.0, 0.0, 0.0, 0.0});
+  const float none[4] = {0.0f, 0.0f, 0.0f, 0.0f};
+  // the coarse x planes wholly outside the work box hold the floor and no source; the threads
+  // share the others
+  const int64_t first = std::min(wb.lo[0] / factor, m[0]);
+  const int64_t last = std::max(first, std::min((wb.hi[0] + factor - 1) / factor, m[0]));
+  const int64_t plane = m[1] * m[2];
+  std::fill(A, A + first * plane, fa);
+  std::fill(R, R + first * plane, 0.0f);
+  std::fill(A + last * plane, A + m[0] * plane, fa);
+  std::fill(R + last * plane, R + m[0] * plane, 0.0f);
+  at::parallel_for(first, last, grain(12 * plane * factor * factor * factor),
+                   [&](int64_t pb, int64_t pe) {
+  for (int64_t I = pb; I < pe; ++I) {
+    std::array<double, 4>& s = plane_sums[I];
+    const int64_t i0 = I * factor, i1 = std::min(i0 + factor, n[0]);
+    for (int64_t J = 0; J < m[1]; ++J)
+      for (int64_t K = 0; K < m[2]; ++K) {
+        const int64_t j0 = J * factor, j1 = std::min(j0 + factor, n[1]);
+        const int64_t k0 = K * factor, k1 = std::min(k0 + factor, n[2]);
+        const int64_t coarse = (I * m[1] + J) * m[2] + K;
+        const bool touched = i0 < wb.hi[0] && wb.lo[0] < i1 && j0 < wb.hi[1] &&
+                             wb.lo[1] < j1 && k0 < wb.hi[2] && wb.lo[2] < k1;
+        if (!touched) {
+          A[coarse] = fa;
+          R[coarse] = 0.0f;
+          continue;
+        }
+        float sum_a = 0.0f, sum_r = 0.0f;
+        for (int64_t i = i0; i < i1; ++i)
+          for (int64_t j = j0; j < j1; ++j)
+            for (int64_t k = k0; k < k1; ++k) {
+              if (!wb.holds(i, j, k)) {
+                sum_a += fa;
+                continue;
+              }
+              const int64_t c = (i * n[1] + j) * n[2] + k;
+              float h[4];
+              if (hb.holds(i, j, k)) {
+                const int64_t q = ((i - hb.lo[0]) * hr.size(2) + (j - hb.lo[1])) * hr.size(3)
+                                  + (k - hb.lo[2]);
+                for (int ch = 0; ch < 4; ++ch) h[ch] = H[ch * hcells + q];
+              } else {
+                std::copy(none, none + 4, h);
+              }
+              const float pl = L[c], ph = h[0], wc = W[c];
+              sum_a += std::max(0.5f * (ph + pl), fa);
+              const float we = wc * (ph - pl);
+              sum_r += we * rate;
+              s[0] += std::fabs(we);
+              s[1] += static_cast<double>(wc * pl);
+              const float chi = std::min(std::max(pl / fchi, 0.0f), 1.0f);
+              const float wv = (wc * chi) * ph;
+              float du2 = 0.0f;
+              for (int k3 = 0; k3 < 3; ++k3) {
+                const float du = low_pass(pl, L[(k3 + 1) * cells + c], fl)
+                                 - low_pass(ph, h[k3 + 1], fl);
+                du2 += du * du;
+              }
+              s[2] += wv;
+              s[3] += static_cast<double>(wv * std::sqrt(du2));
+            }
+        const float count = static_cast<float>((i1 - i0) * (j1 - j0) * (k1 - k0));
+        A[coarse] = sum_a / count;
+        R[coarse] = sum_r / count;
+      }
   }
-  return {a, rhs, {occ, ref, wsum, verr}};
+  });
+  std::vector<double> sums(4, 0.0);
+  for (const auto& s : plane_sums)
+    for (int q = 0; q < 4; ++q) sums[q] += s[q];
+  return {a, rhs, sums};
+}
+
+// Trilinear interpolation of a coarse cell field to the fine cells of ``factor`` times
+// smaller cells, along one axis: F.interpolate's rule (align_corners False): the source
+// coordinate max((d + 1/2) / factor - 1/2, 0), its floor and the next cell (the last one
+// repeated at the far edge), the weight of the next the fraction.
+struct Taps1 {
+  std::vector<int64_t> i0, i1;
+  std::vector<float> w1;
+  Taps1(int64_t lo, int64_t hi, int64_t factor, int64_t coarse) {
+    const float scale = 1.0f / static_cast<float>(factor);
+    for (int64_t d = lo; d < hi; ++d) {
+      float src = scale * (static_cast<float>(d) + 0.5f) - 0.5f;
+      src = src < 0.0f ? 0.0f : src;
+      const int64_t a = static_cast<int64_t>(src);
+      i0.push_back(a);
+      i1.push_back(a < coarse - 1 ? a + 1 : a);
+      w1.push_back(src - static_cast<float>(a));
+    }
+  }
+};
+
+// The velocity change of one update (guide_solve.guide_correction) over the cells of hr's
+// block: dv = beta [W chi (u_LR - u_HR) + S g], g = grad psi with |g| clamped to max_speed
+// (no position term when psi is empty), and S; with the largest |g| S over the block. psi
+// lives on the solve's grid (``factor`` times the cell; guide_sources): interpolated
+// trilinearly to the fine cells (F.interpolate's rule) over the block and a cell around it,
+// then differentiated by torch.gradient's rule (central inside the grid, one-sided at its
+// faces, 0 along an axis of one cell). lr: (4, nx, ny, nz); hr: (4, n0, n1, n2) from
+// ``hr_start``; w, s: (nx, ny, nz); float32. Returns (4, n0, n1, n2): dv, then S.
+std::tuple<Tensor, double> guide_velocity(Tensor lr, Tensor hr, std::vector<int64_t> hr_start,
+                                          Tensor w, Tensor s, Tensor psi, int64_t factor,
+                                          double cell, double beta, double max_speed,
+                                          double phi_floor, double chi_full) {
+  TORCH_CHECK(lr.dim() == 4 && lr.size(0) == 4 && hr.dim() == 4 && hr.size(0) == 4,
+              "lr, hr: (4, nx, ny, nz)");
+  TORCH_CHECK(w.dim() == 3 && w.sizes() == lr.sizes().slice(1) && s.sizes() == w.sizes(),
+              "w, s: (nx, ny, nz)");
+  TORCH_CHECK(factor >= 1, "factor: at least 1");
+  const int64_t n[3] = {w.size(0), w.size(1), w.size(2)}, cells = w.numel();
+  int64_t m[3];
+  for (int a = 0; a < 3; ++a) m[a] = (n[a] + factor - 1) / factor;
+  const bool position = psi.numel() > 0;
+  TORCH_CHECK(!position || (psi.dim() == 3 && psi.size(0) == m[0] && psi.size(1) == m[1] &&
+                            psi.size(2) == m[2]), "psi: the solve's grid, or empty");
+  lr = lr.contiguous();
+  hr = hr.contiguous();
+  w = w.contiguous();
+  s = s.contiguous();
+  if (position) psi = psi.contiguous();
+  const Box hb = block_box(hr, hr_start, n);
+  const int64_t b[3] = {hr.size(1), hr.size(2), hr.size(3)}, hcells = b[0] * b[1] * b[2];
+  Tensor dv = torch::empty_like(hr);
+  float* D = dv.data_ptr<float>();
+  const float *L = lr.data_ptr<float>(), *H = hr.data_ptr<float>();
+  const float *W = w.data_ptr<float>(), *S = s.data_ptr<float>();
+  const float fl = static_cast<float>(phi_floor), fchi = static_cast<float>(chi_full);
+  const float fb = static_cast<float>(beta), fmax = static_cast<float>(max_speed);
+  const float fcell = static_cast<float>(cell);
+  // psi on the fine cells of the block and one cell around it (within the grid)
+  Box e{};
+  for (int a = 0; a < 3; ++a) {
+    e.lo[a] = std::max<int64_t>(hb.lo[a] - 1, 0);
+    e.hi[a] = std::min<int64_t>(hb.hi[a] + 1, n[a]);
+  }
+  const int64_t es[3] = {e.size(0), e.size(1), e.size(2)};
+  std::vector<float> fine(position ? es[0] * es[1] * es[2] : 0);
+  if (position && hcells > 0) {
+    const float* P = psi.data_ptr<float>();
+    const Taps1 tx(e.lo[0], e.hi[0], factor, m[0]), ty(e.lo[1], e.hi[1], factor, m[1]),
+        tz(e.lo[2], e.hi[2], factor, m[2]);
+    at::parallel_for(0, es[0], grain(30 * es[1] * es[2]), [&](int64_t pb, int64_t pe) {
+      for (int64_t i = pb; i < pe; ++i)
+        for (int64_t j = 0; j < es[1]; ++j)
+          for (int64_t k = 0; k < es[2]; ++k) {
+            const int64_t xs[2] = {tx.i0[i], tx.i1[i]}, ys[2] = {ty.i0[j], ty.i1[j]},
+                          zs[2] = {tz.i0[k], tz.i1[k]};
+            const float wx[2] = {1.0f - tx.w1[i], tx.w1[i]}, wy[2] = {1.0f - ty.w1[j], ty.w1[j]},
+                        wz[2] = {1.0f - tz.w1[k], tz.w1[k]};
+            float acc = 0.0f;
+            for (int dx = 0; dx < 2; ++dx)
+              for (int dy = 0; dy < 2; ++dy) {
+                const float* row = P + (xs[dx] * m[1] + ys[dy]) * m[2];
+                acc += wx[dx] * (wy[dy] * (wz[0] * row[zs[0]] + wz[1] * row[zs[1]]));
+              }
+            fine[(i * es[1] + j) * es[2] + k] = acc;
+          }
+    });
+  }
+  // d psi / d axis at fine cell (i, j, k) of the grid, by torch.gradient's rule
+  auto grad = [&](int axis, int64_t i, int64_t j, int64_t k) -> float {
+    const int64_t at[3] = {i, j, k};
+    if (n[axis] < 2) return 0.0f;
+    int64_t lo[3] = {i, j, k}, hi[3] = {i, j, k};
+    float span = 2.0f * fcell;
+    if (at[axis] == 0) {
+      hi[axis] += 1;
+      span = fcell;
+    } else if (at[axis] == n[axis] - 1) {
+      lo[axis] -= 1;
+      span = fcell;
+    } else {
+      lo[axis] -= 1;
+      hi[axis] += 1;
+    }
+    auto f = [&](const int64_t* c) {
+      return fine[((c[0] - e.lo[0]) * es[1] + (c[1] - e.lo[1])) * es[2] + (c[2] - e.lo[2])];
+    };
+    return (f(hi) - f(lo)) / span;
+  };
+  std::vector<float> plane_largest(b[0], 0.0f);   // a max per x plane, then over the planes
+  at::parallel_for(0, b[0], grain(60 * b[1] * b[2]), [&](int64_t pb, int64_t pe) {
+  for (int64_t bi = pb; bi < pe; ++bi) {
+    float& largest = plane_largest[bi];
+    for (int64_t bj = 0; bj < b[1]; ++bj)
+      for (int64_t bk = 0; bk < b[2]; ++bk) {
+        const int64_t i = hb.lo[0] + bi, j = hb.lo[1] + bj, k = hb.lo[2] + bk;
+        const int64_t c = (i * n[1] + j) * n[2] + k, q = (bi * b[1] + bj) * b[2] + bk;
+        float g[3] = {0.0f, 0.0f, 0.0f};
+        if (position) {
+          for (int a = 0; a < 3; ++a) g[a] = grad(a, i, j, k);
+          const float speed = std::sqrt((g[0] * g[0] + g[1] * g[1]) + g[2] * g[2]);
+          if (speed > fmax) {
+            const float f = fmax / std::max(speed, 1e-30f);
+            for (float& gk : g) gk *= f;
+          }
+          largest = std::max(largest, std::sqrt((g[0] * g[0] + g[1] * g[1]) + g[2] * g[2])
+                                      * S[c]);
+        }
+        const float pl = L[c], ph = H[q];
+        const float wchi = W[c] * std::min(std::max(pl / fchi, 0.0f), 1.0f);
+        for (int a = 0; a < 3; ++a) {
+          const float du = low_pass(pl, L[(a + 1) * cells + c], fl)
+                           - low_pass(ph, H[(a + 1) * hcells + q], fl);
+          D[a * hcells + q] = fb * (wchi * du + S[c] * g[a]);
+        }
+        D[3 * hcells + q] = S[c];
+      }
+  }
+  });
+  float largest = 0.0f;
+  for (const float v : plane_largest) largest = std::max(largest, v);
+  return {dv, static_cast<double>(largest)};
 }
 
 // d psi / d axis at cell c by torch.gradient's rule: central differences inside, one-sided
@@ -380,66 +667,6 @@ inline float gradient_at(const float* psi, int64_t c, int64_t i, int64_t len, in
   if (i == 0) return (psi[c + stride] - psi[c]) / cell;
   if (i == len - 1) return (psi[c] - psi[c - stride]) / cell;
   return (psi[c + stride] - psi[c - stride]) / (2.0f * cell);
-}
-
-// The velocity change of one update (guide_solve.guide_correction):
-// dv = beta [W chi (u_LR - u_HR) + S g], g = grad psi with |g| clamped to max_speed (no
-// position term when psi is empty), and the largest |g| S. lr, hr: (4, nx, ny, nz); w, s, psi:
-// (nx, ny, nz); float32.
-std::tuple<Tensor, double> guide_velocity(Tensor lr, Tensor hr, Tensor w, Tensor s,
-                                          Tensor psi, double cell, double beta,
-                                          double max_speed, double phi_floor,
-                                          double chi_full) {
-  TORCH_CHECK(lr.dim() == 4 && lr.size(0) == 4 && lr.sizes() == hr.sizes(),
-              "lr, hr: (4, nx, ny, nz)");
-  TORCH_CHECK(w.sizes() == lr.sizes().slice(1) && s.sizes() == w.sizes(), "w, s: (nx, ny, nz)");
-  const bool position = psi.numel() > 0;
-  TORCH_CHECK(!position || psi.sizes() == w.sizes(), "psi: (nx, ny, nz) or empty");
-  lr = lr.contiguous();
-  hr = hr.contiguous();
-  w = w.contiguous();
-  s = s.contiguous();
-  if (position) psi = psi.contiguous();
-  const int64_t nx = w.size(0), ny = w.size(1), nz = w.size(2), n = w.numel();
-  Tensor dv = torch::empty_like(lr.narrow(0, 0, 3));
-  float* D = dv.data_ptr<float>();
-  const float *L = lr.data_ptr<float>(), *H = hr.data_ptr<float>();
-  const float *W = w.data_ptr<float>(), *S = s.data_ptr<float>();
-  const float* P = position ? psi.data_ptr<float>() : nullptr;
-  const float fl = static_cast<float>(phi_floor), fchi = static_cast<float>(chi_full);
-  const float fb = static_cast<float>(beta), fmax = static_cast<float>(max_speed);
-  const float fcell = static_cast<float>(cell);
-  std::vector<float> plane_largest(nx, 0.0f);   // a max per x plane, then over the planes
-  at::parallel_for(0, nx, grain(40 * ny * nz), [&](int64_t b, int64_t e) {
-  for (int64_t i = b; i < e; ++i) {
-    float& largest = plane_largest[i];
-    for (int64_t j = 0; j < ny; ++j)
-      for (int64_t k = 0; k < nz; ++k) {
-        const int64_t c = (i * ny + j) * nz + k;
-        float g[3] = {0.0f, 0.0f, 0.0f};
-        if (position) {
-          g[0] = gradient_at(P, c, i, nx, ny * nz, fcell);
-          g[1] = gradient_at(P, c, j, ny, nz, fcell);
-          g[2] = gradient_at(P, c, k, nz, 1, fcell);
-          const float speed = std::sqrt((g[0] * g[0] + g[1] * g[1]) + g[2] * g[2]);
-          if (speed > fmax) {
-            const float f = fmax / std::max(speed, 1e-30f);
-            for (float& gk : g) gk *= f;
-          }
-          largest = std::max(largest, std::sqrt((g[0] * g[0] + g[1] * g[1]) + g[2] * g[2])
-                                      * S[c]);
-        }
-        const float wchi = W[c] * std::min(std::max(L[c] / fchi, 0.0f), 1.0f);
-        for (int a = 0; a < 3; ++a) {
-          const float du = low_pass(L, n, c, a, fl) - low_pass(H, n, c, a, fl);
-          D[a * n + c] = fb * (wchi * du + S[c] * g[a]);
-        }
-      }
-  }
-  });
-  float largest = 0.0f;
-  for (const float m : plane_largest) largest = std::max(largest, m);
-  return {dv, static_cast<double>(largest)};
 }
 
 // The guide's fields (4, nx, ny, nz) between two frames (guide_track.GuideTrack.at): phi by
@@ -606,13 +833,20 @@ std::tuple<Tensor, Tensor> decode_frame(const std::string& phi, const std::strin
           std::copy_n(block.data() + ((c * bx + i) * by + j) * bz, bz,
                       F + c * n + ((i0 + i) * ny + (j0 + j)) * nz + k0);
   }
-  Tensor rate = torch::empty({nx, ny, nz}, torch::kFloat);
+  // -div M over the box and a cell around it (beyond them M and its differences are zero)
+  int64_t lo[3] = {0, 0, 0}, hi[3] = {nx, ny, nz};
+  if (!box.empty())
+    for (int a = 0; a < 3; ++a) {
+      lo[a] = std::max<int64_t>(box[a] - 1, 0);
+      hi[a] = std::min<int64_t>(box[3 + a] + 1, shape[a]);
+    }
+  Tensor rate = torch::zeros({nx, ny, nz}, torch::kFloat);
   float* R = rate.data_ptr<float>();
   const float h = static_cast<float>(cell);
-  at::parallel_for(0, nx, grain(12 * ny * nz), [&](int64_t b, int64_t e) {
+  at::parallel_for(lo[0], std::max(lo[0], hi[0]), grain(12 * ny * nz), [&](int64_t b, int64_t e) {
     for (int64_t i = b; i < e; ++i)
-      for (int64_t j = 0; j < ny; ++j)
-        for (int64_t k = 0; k < nz; ++k) {
+      for (int64_t j = lo[1]; j < hi[1]; ++j)
+        for (int64_t k = lo[2]; k < hi[2]; ++k) {
           const int64_t c = (i * ny + j) * nz + k;
           const float div = (gradient_at(F + n, c, i, nx, ny * nz, h)
                              + gradient_at(F + 2 * n, c, j, ny, nz, h))
