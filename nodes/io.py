@@ -32,6 +32,10 @@ class RunOutput(Protocol):
 
     def table(self, name: str, columns: Sequence[str]) -> Table: ...
 
+    def attachment(self, name: str, data: bytes, time: float, media_type: str) -> None:
+        """Embed binary ``data`` (an MCAP attachment) under ``name`` at simulated ``time``: for
+        bulk values a JSON message refers to by name (the guide's frames)."""
+
 
 class RunContext(Protocol):
     """What every node's ``setup``/``run``/``finish`` receives."""
@@ -58,6 +62,11 @@ class RunContext(Protocol):
                     ) -> tuple[dict[str, list[tuple[float, Any]]], str | None]:
         """:meth:`read_topic` for several topics in one pass over the file: their messages by
         topic (an empty list for a topic the file lacks) and the damage note."""
+
+    def read_log(self, path: str, topics: Sequence[str], attachments: str
+                 ) -> tuple[dict[str, list[tuple[float, Any]]], dict[str, bytes], str | None]:
+        """:meth:`read_topics` and, in the same pass, the data of every whole attachment whose
+        name starts with ``attachments``, by name."""
 
     def reserve(self, node_id: str, kind: str, count: int, param: str, spacing: float) -> None:
         """Called before a node creates ``count`` particles (``kind`` "fluid") or wall samples

@@ -336,8 +336,10 @@ def main(argv: Sequence[str] | None = None) -> int:
 def _main(argv: Sequence[str] | None) -> int:
     from sphgraph.graph.errors import SphgraphError
     from sphgraph.nodes.errors import NumericalError
+    from sphgraph.runtime.allocator import tune_allocator
     from sphgraph.runtime.errors import InternalError, Terminated
     args = build_parser().parse_args(argv)
+    tune_allocator()        # before the command's tensors (runtime/allocator.py)
     try:
         return args.func(args)
     except SphgraphError as e:

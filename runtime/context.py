@@ -52,10 +52,15 @@ class Context:
 
     def read_topics(self, path: str, topics):
         """See ``nodes.io.RunContext.read_topics``: one scan of the file for all of them."""
+        messages, _, damage = self.read_log(path, topics, None)
+        return messages, damage
+
+    def read_log(self, path: str, topics, attachments: str | None):
+        """See ``nodes.io.RunContext.read_log``."""
         from sphgraph.runtime.mcap_read import recover_messages
         from sphgraph.runtime.outdir import lock_holder
         topics = list(topics)
-        rec = recover_messages(path, topics)
+        rec = recover_messages(path, topics, attachments=attachments)
         messages: dict[str, list] = {t: [] for t in topics}
         collecting = gc.isenabled()
         gc.disable()    # decoded JSON holds no cycles: no collections while the log is read
@@ -66,10 +71,10 @@ class Context:
             if collecting:
                 gc.enable()
         if not rec.report.damaged:
-            return messages, None
+            return messages, rec.attachments, None
         holder = lock_holder(Path(path))
         still = f"; it is still being written by another run ({holder})" if holder else ""
-        return messages, rec.report.describe() + still
+        return messages, rec.attachments, rec.report.describe() + still
 
     def warn(self, node_id: str, message: str) -> None:
         line = f"node '{node_id}': {message}"

@@ -258,6 +258,16 @@ class McapOutput:
         self._tables[key] = table
         return table
 
+    def attachment(self, name: str, data: bytes, time: float, media_type: str) -> None:
+        """Embed ``data`` as the MCAP attachment ``name`` (log time: simulated ``time``),
+        written at once, outside the chunk in progress."""
+        self._check_open()
+        if not isinstance(name, str) or not name:
+            raise ValueError(f"attachment name must be a non-empty string, got {name!r}")
+        with interrupts_deferred():
+            self._writer.add_attachment(create_time=0, log_time=time_to_ns(time), name=name,
+                                        media_type=media_type, data=bytes(data))
+
     # -- extras -----------------------------------------------------------------------------
 
     def add_metadata(self, name: str, data: Mapping[str, str]) -> None:
@@ -428,6 +438,9 @@ class NullOutput:
 
     def table(self, name: str, columns: Sequence[str]) -> _NullTable:
         return _NullTable()
+
+    def attachment(self, name: str, data: bytes, time: float, media_type: str) -> None:
+        pass
 
     def add_metadata(self, name: str, data: Mapping[str, str]) -> None:
         pass

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import struct
+import zlib
 from dataclasses import dataclass, field
 from io import BytesIO
 from pathlib import Path
@@ -19,7 +20,7 @@ from mcap.data_stream import ReadDataStream
 from mcap.exceptions import McapError
 from mcap.opcode import Opcode
 from mcap.reader import McapReader, make_reader
-from mcap.records import Channel, Chunk, Message, Metadata, Schema
+from mcap.records import Attachment, Channel, Chunk, Message, Metadata, Schema
 from mcap.stream_reader import breakup_chunk
 
 from sphgraph.graph.errors import SphgraphError
@@ -338,19 +339,25 @@ class RecoveredMessages:
     file order; ``report`` (a :class:`RecoveryReport`) is complete once iteration has ended.
     ``raw()`` yields ``(schema, channel, message)`` mcap records instead."""
 
-    def __init__(self, path: str | Path, topics: str | Iterable[str] | None = None):
+    def __init__(self, path: str | Path, topics: str | Iterable[str] | None = None,
+                 attachments: str | None = None):
         self.path = Path(path)
         self._topics = _topic_filter(topics)
         _check_mcap_file(self.path)
         self.report = RecoveryReport(path=str(self.path), file_size=self.path.stat().st_size)
         self._used = False
+        self._prefix = attachments
+        # name -> data of the whole attachments whose names start with ``attachments`` (filled
+        # in while iterating; a corrupt one is skipped and noted in the report)
+        self.attachments: dict[str, bytes] = {}
 
     def raw(self) -> Iterator[tuple[Any, Any, Any]]:
         if self._used:
             raise RuntimeError("RecoveredMessages can be iterated once; make a new one")
         self._used = True
         wanted = set(self._topics) if self._topics is not None else None
-        for schema, channel, message in _scan(self.path, self.report):
+        kept = None if self._prefix is None else (self._prefix, self.attachments)
+        for schema, channel, message in _scan(self.path, self.report, kept):
             if wanted is None or channel.topic in wanted:
                 yield schema, channel, message
 
@@ -371,7 +378,8 @@ def decode_json(channel: Any, message: Any) -> Any:
         return None
 
 
-def recover_messages(path: str | Path, topics: str | Iterable[str] | None = None) -> RecoveredMessages:
+def recover_messages(path: str | Path, topics: str | Iterable[str] | None = None,
+                     attachments: str | None = None) -> RecoveredMessages:
     """Read the messages of a finished, truncated or corrupt file up to its last complete chunk.
 
         rec = recover_messages("runs/db/run.mcap", "/keyframes")
@@ -380,27 +388,33 @@ def recover_messages(path: str | Path, topics: str | Iterable[str] | None = None
         if rec.report.damaged:
             print(rec.report.describe())   # "... recovered 12 messages ...: /keyframes 12 (to t = 0.4 s)"
 
+    With ``attachments`` (a name prefix) the whole attachments of that prefix are kept too, in
+    ``rec.attachments`` (name -> data).
+
     Raises :class:`McapReadError` only when the file is missing or is not MCAP at all."""
-    return RecoveredMessages(path, topics)
+    return RecoveredMessages(path, topics, attachments)
 
 
 _HEADER = struct.Struct("<BQ")
 
 
-def _scan(path: Path, report: RecoveryReport) -> Iterator[tuple[Any, Any, Any]]:
-    for _offset, schema, channel, message in scan_from(path, report):
+def _scan(path: Path, report: RecoveryReport, attachments=None) -> Iterator[tuple[Any, Any, Any]]:
+    for _offset, schema, channel, message in scan_from(path, report, attachments=attachments):
         yield schema, channel, message
 
 
 def scan_from(path: str | Path, report: RecoveryReport, offset: int | None = None,
-              schemas: dict[int, Any] | None = None, channels: dict[int, Any] | None = None
+              schemas: dict[int, Any] | None = None, channels: dict[int, Any] | None = None,
+              attachments: tuple[str, dict[str, bytes]] | None = None
               ) -> Iterator[tuple[int, Any, Any, Any]]:
     """The linear scan of :func:`recover_messages`, from byte ``offset`` (a record boundary:
     the start, or a ``report.readable_until`` of an earlier scan) and with the ``schemas`` and
     ``channels`` an earlier scan collected (both dicts are filled in as records are read).
     Yields ``(record_offset, schema, channel, message)``: the byte offset of the record that
     holds the message (its chunk) comes with it, so a reader of a file that is still growing
-    can index it once, resume where it stopped and read one chunk back later."""
+    can index it once, resume where it stopped and read one chunk back later. ``attachments``
+    (prefix, dict): the data of every whole attachment whose name starts with the prefix goes
+    into the dict by name (its CRC checked; a corrupt one is noted in ``report.bad_chunks``)."""
     path = Path(path)
     schemas = {} if schemas is None else schemas
     channels = {} if channels is None else channels
@@ -460,6 +474,8 @@ def scan_from(path: str | Path, report: RecoveryReport, offset: int | None = Non
                     for rec in records:
                         for item in _take(rec, schemas, channels, report):
                             yield (start, *item)
+                elif opcode == Opcode.ATTACHMENT and attachments is not None:
+                    _keep_attachment(body, start, attachments, report)
                 elif opcode in (Opcode.SCHEMA, Opcode.CHANNEL, Opcode.MESSAGE, Opcode.METADATA):
                     rec = _read_top_level(opcode, stream, length)
                     for item in _take(rec, schemas, channels, report):
@@ -469,6 +485,21 @@ def scan_from(path: str | Path, report: RecoveryReport, offset: int | None = Non
                 report.reason = f"corrupt {_opcode_name(opcode)} record ({_describe(exc)})"
                 return
             report.readable_until = offset
+
+
+def _keep_attachment(body: bytes, start: int, attachments: tuple[str, dict[str, bytes]],
+                     report: RecoveryReport) -> None:
+    """Put an attachment record's data under its name when the name has the prefix and the
+    record's CRC (of everything before it; 0: none written) matches."""
+    prefix, kept = attachments
+    rec = Attachment.read(ReadDataStream(BytesIO(body)))
+    if not rec.name.startswith(prefix):
+        return
+    crc = int.from_bytes(body[-4:], "little")
+    if crc and zlib.crc32(memoryview(body)[:-4]) != crc:
+        report.bad_chunks.append((start, f"attachment {rec.name!r}: CRC mismatch"))
+        return
+    kept[rec.name] = rec.data
 
 
 def _opcode_name(opcode: int) -> str:

@@ -19,6 +19,7 @@ from sphgraph.graph import GraphError, GraphFile, Registry
 from sphgraph.graph.loader import apply_overrides, load_graph
 from sphgraph.graph.plan import Plan, make_plan
 from sphgraph.graph.validate import validate
+from sphgraph.runtime.allocator import tune_allocator
 from sphgraph.runtime.context import Context
 from sphgraph.runtime.devices import pick_device
 from sphgraph.runtime.errors import CommandError, OutDirError
@@ -97,6 +98,7 @@ def run_graph(graph: str | Path | GraphFile, sets: Sequence[str] = (),
     many seconds of wall time (for logs); ``on_node``: the scheduler's hook
     (``runtime.scheduler``: called after each node ran, with its outputs, the phase and its
     inputs)."""
+    tune_allocator()
     prep = prepared or prepare(graph, sets)
     spec = prep.graph
     if until is not None and not (math.isfinite(until) and until > 0):

@@ -18,7 +18,7 @@ from sphgraph.nodes.control.points import grid_centres, make_points
 from sphgraph.nodes.control.sampling import point_pairs, sample, sample_points
 from sphgraph.nodes.errors import NodeError
 from sphgraph.runtime.cli import main
-from sphgraph.runtime.mcap_read import recover_messages
+from sphgraph.runtime.mcap_read import RecoveryReport, recover_messages, scan_from
 from sphgraph.runtime.session import run_graph
 from tests.helpers import ctx, fluid_box, resolved
 
@@ -458,13 +458,17 @@ def test_keyframes_that_end_early_are_an_error_or_released(tmp_path, capsys):
 
 def test_truncated_preview_is_used_up_to_its_last_complete_keyframe(tmp_path, capsys,
                                                                      monkeypatch):
-    # small chunks, so that half the file holds complete chunks whatever the wall clock did
-    monkeypatch.setattr("sphgraph.runtime.mcap_output.CHUNK_SIZE", 16_384)
+    # small chunks, so that the file holds several whatever the wall clock did; cut inside the
+    # chunk of the middle keyframe (the guide's attachments, written at once, make most of
+    # the file's bytes: half the file need not hold half the keyframes)
+    monkeypatch.setattr("sphgraph.runtime.mcap_output.CHUNK_SIZE", 2_048)
     path, _ = small_preview(tmp_path, IMPACT, until=0.03)
     monkeypatch.undo()
     cut = tmp_path / "cut.mcap"
     data = path.read_bytes()
-    cut.write_bytes(data[: len(data) // 2])
+    report = RecoveryReport(str(path), len(data))
+    starts = [at for at, _, ch, _ in scan_from(path, report) if ch.topic == "/keyframes"]
+    cut.write_bytes(data[: starts[len(starts) // 2] + 20])
     times = [t for _, t, _ in recover_messages(cut, "/keyframes")]
     assert 0 < len(times) and times[-1] < 0.03
     g = controlled_graph("controlled", cut, IMPACT)

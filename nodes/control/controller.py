@@ -45,15 +45,22 @@ class KeyframeController(Node):
     outputs = {"particles": Port(PARTICLES, "with corrected velocities")}
     Params = KeyframeParams
 
-    def read_topics(self, ctx, wanted):
+    def read_topics(self, ctx, wanted, attachments: str | None = None):
         """For each ``(topic, parse, what)`` of ``wanted``: ``parse`` of the decoded messages of
         ``topic`` in the keyframe file and the release time after which control stops
         (coverage, damage: module docstring); a NodeError naming ``keyframes`` when the file
-        cannot be read. The file is read once (the preview's log holds its particles too)."""
+        cannot be read. The file is read once (the preview's log holds its particles too).
+        With ``attachments`` (a name prefix) every ``parse`` also gets the file's attachments
+        of that prefix, by name."""
         path = Path(self.params.keyframes)
+        topics = [w[0] for w in wanted]
         try:
-            messages, damage = ctx.read_topics(str(path), [w[0] for w in wanted])
-            tracks = [parse(messages[topic]) for topic, parse, _ in wanted]
+            if attachments is None:
+                messages, damage = ctx.read_topics(str(path), topics)
+                tracks = [parse(messages[topic]) for topic, parse, _ in wanted]
+            else:
+                messages, attached, damage = ctx.read_log(str(path), topics, attachments)
+                tracks = [parse(messages[topic], attached) for topic, parse, _ in wanted]
         except ValueError as e:  # the reader's errors name the file already
             text = str(e) if str(e).startswith(str(path)) else f"{path}: {e}"
             raise NodeError(self.id, text, "keyframes") from None
@@ -83,12 +90,15 @@ class KeyframeController(Node):
             return track, end
         return track, math.inf
 
-    def read_keyframes(self, ctx, also=()) -> list:
+    def read_keyframes(self, ctx, also=(), attachments: str | None = None) -> list:
         """Read the keyframes (``self.track``, ``self.release_after``) and, in the same pass
-        over the file, the ``(topic, parse, what)`` of ``also``: their (track, release)."""
+        over the file, the ``(topic, parse, what)`` of ``also``: their (track, release); with
+        ``attachments``, each of those ``parse`` gets the attachments too (:meth:`read_topics`)."""
         self.track: KeyframeTrack
+        keyframes = track_from_messages if attachments is None else \
+            (lambda messages, _: track_from_messages(messages))
         (self.track, self.release_after), *others = self.read_topics(
-            ctx, [(KEYFRAME_TOPIC, track_from_messages, "keyframes"), *also])
+            ctx, [(KEYFRAME_TOPIC, keyframes, "keyframes"), *also], attachments)
         self._checked = False
         return others
 

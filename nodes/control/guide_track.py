@@ -6,14 +6,22 @@ One message (schema ``sphgraph.control.Guide``, JSON, registered in the file) pe
     {"time": t, "step": n, "spacing": s_LR,
      "grid": {"lo": [x, y, z], "cell": c, "shape": [nx, ny, nz], "sigma": sigma,
               "walls": [[lo], [hi]] or null},
-     "encoding": "float16-le-base64", "box": [[i0, j0, k0], [i1, j1, k1]],
-     "phi": "<values>", "momentum": "<3 x values: Mx, then My, then Mz>"}
+     "encoding": "float16-le-shuffled-zstd-attachment", "box": [[i0, j0, k0], [i1, j1, k1]],
+     "attachment": "/guide/<n>"}
 
-(C order over (x, y, z); definitions in :mod:`nodes.control.guide_grid`.) The fields are
-stored over ``box``, the cells [i0, i1) x [j0, j1) x [k0, k1) that hold every cell whose
-float16 value is not +0 (``active_box``): the tank above the water and ahead of the surge is
-zero, about half of an obstacle dam-break frame. A message without ``box`` (an earlier file)
-holds the whole grid.
+The values, phi then the three components of M (Mx, then My, then Mz), each over ``box`` in C
+order over (x, y, z) (definitions in :mod:`nodes.control.guide_grid`), are float16
+little-endian, byte-shuffled (every value's low byte, then every high byte) and
+zstd-compressed, in the MCAP attachment of that name (media type ``application/zstd``),
+written just before the message: a file cut after a message holds its frame whole. Why not in
+the message: as base64 text inside JSON (the earlier ``"encoding": "float16-le-base64"`` with
+``"phi"`` and ``"momentum"`` strings, still read) the obstacle dam break's sixty frames were
+78 MB of text, and reading them (the chunks' zstd, the JSON, the base64) took the guided run
+0.19 s at set-up, a third of the guide's whole cost; attached, the same frames are 29 MB and
+read in about 0.03 s (docs/control.md). ``box`` is the cells [i0, i1) x [j0, j1) x [k0, k1)
+holding every cell whose float16 value is not +0 (``active_box``): the tank above the water
+and ahead of the surge is zero, about half of an obstacle dam-break frame. A message without
+``box`` (an earlier file) holds the whole grid.
 
 Between two guide frames k-1 and k (times t0 < t <= t1, s = (t - t0) / (t1 - t0), h = t1 - t0)
 the HR run takes phi by cubic Hermite interpolation in time, with the time derivative the
@@ -33,14 +41,19 @@ from __future__ import annotations
 import bisect
 from dataclasses import dataclass, field
 
+import numpy as np
 import torch
+import zstandard
 
 from sphgraph.nodes.control.guide_block import hull
 from sphgraph.nodes.control.guide_grid import GuideGrid, decode, encode, native_kernels
 from sphgraph.nodes.topics import GUIDE_TOPIC
 
 GUIDE_SCHEMA_NAME = "sphgraph.control.Guide"
-ENCODING = "float16-le-base64"
+ENCODING = "float16-le-base64"                       # values in the message (earlier files)
+ATTACHED = "float16-le-shuffled-zstd-attachment"     # values in an MCAP attachment
+ATTACHMENT_MEDIA_TYPE = "application/zstd"
+ZSTD_LEVEL = 1        # as small as level 3 on these frames (2.0x) at half the time
 
 _VEC3 = {"type": "array", "items": {"type": "number"}, "minItems": 3, "maxItems": 3}
 GUIDE_SCHEMA = {
@@ -71,9 +84,13 @@ GUIDE_SCHEMA = {
             },
             "required": ["lo", "cell", "shape", "sigma"],
         },
-        "encoding": {"type": "string", "enum": [ENCODING],
-                     "description": "float16 little-endian values, C order over (x, y, z), "
-                                    "base64"},
+        "encoding": {"type": "string", "enum": [ATTACHED, ENCODING],
+                     "description": "float16 little-endian values, C order over (x, y, z): "
+                                    "byte-shuffled and zstd-compressed in the attachment "
+                                    "named by 'attachment' (phi, then Mx, My, Mz), or base64 "
+                                    "in 'phi' and 'momentum'"},
+        "attachment": {"type": "string", "description": "the MCAP attachment holding the "
+                       "values (encoding " + ATTACHED + ")"},
         "box": {"type": "array", "minItems": 2, "maxItems": 2,
                 "items": {"type": "array", "items": {"type": "integer", "minimum": 0},
                           "minItems": 3, "maxItems": 3},
@@ -83,7 +100,8 @@ GUIDE_SCHEMA = {
         "momentum": {"type": "string", "description": "momentum per volume [m/s]: the x, y "
                      "and z components, each a whole grid, one after the other"},
     },
-    "required": ["time", "step", "spacing", "grid", "encoding", "phi", "momentum"],
+    "required": ["time", "step", "spacing", "grid", "encoding"],
+    "anyOf": [{"required": ["attachment"]}, {"required": ["phi", "momentum"]}],
 }
 
 
@@ -103,14 +121,48 @@ def active_box(fields: torch.Tensor) -> tuple[list[int], list[int]]:
     return lo, hi
 
 
+def guide_record(time: float, step: int, spacing: float, grid: GuideGrid, fields: torch.Tensor,
+                 name: str) -> tuple[dict, bytes]:
+    """(message, attachment data) of fields (4, nx, ny, nz): phi, then M, over their
+    :func:`active_box`, the values in the attachment ``name`` (module docstring)."""
+    lo, hi = active_box(fields)
+    block = fields[:, lo[0]:hi[0], lo[1]:hi[1], lo[2]:hi[2]].float()
+    message = {"time": time, "step": step, "spacing": spacing, "grid": grid.describe(),
+               "encoding": ATTACHED, "box": [lo, hi], "attachment": name}
+    return message, zstandard.ZstdCompressor(level=ZSTD_LEVEL).compress(pack_half(block))
+
+
 def guide_message(time: float, step: int, spacing: float, grid: GuideGrid,
                   fields: torch.Tensor) -> dict:
-    """The record of fields (4, nx, ny, nz): phi, then M, over their :func:`active_box`."""
+    """The record of fields with the values in the message, base64 (the earlier form, still
+    read: module docstring)."""
     lo, hi = active_box(fields)
     block = fields[:, lo[0]:hi[0], lo[1]:hi[1], lo[2]:hi[2]]
     return {"time": time, "step": step, "spacing": spacing, "grid": grid.describe(),
             "encoding": ENCODING, "box": [lo, hi], "phi": encode(block[0]),
             "momentum": encode(block[1:])}
+
+
+def pack_half(f: torch.Tensor) -> bytes:
+    """float16 little-endian values of f, byte-shuffled (module docstring): by the native
+    kernel where it is built, else by numpy (the same bytes)."""
+    f = f.detach().cpu().float().contiguous()
+    ext = native_kernels()
+    if ext is not None:
+        return ext.pack_half(f)
+    with np.errstate(over="ignore"):           # beyond float16: inf, as the native kernel
+        pairs = f.numpy().astype("<f2").view(np.uint8).reshape(-1, 2)
+    return np.ascontiguousarray(pairs.T).tobytes()
+
+
+def unpack_half(raw: bytes, count: int) -> torch.Tensor:
+    """The inverse of :func:`pack_half`: ``count`` float32 values (ValueError if the size
+    differs)."""
+    if len(raw) != 2 * count:
+        raise ValueError(f"a frame holds {len(raw) // 2} values, its box {count}")
+    pairs = np.frombuffer(raw, dtype=np.uint8).reshape(2, count)
+    return torch.from_numpy(np.ascontiguousarray(pairs.T).view("<f2").astype(np.float32)
+                            .reshape(-1))
 
 
 def _box(m: dict, shape) -> list[int] | None:
@@ -133,6 +185,7 @@ class GuideTrack:
     grid: GuideGrid
     spacing: float
     messages: list[dict]
+    attachments: dict[str, bytes] = field(default_factory=dict, repr=False)
     _decoded: dict = field(default_factory=dict, repr=False, compare=False)
 
     @property
@@ -155,20 +208,29 @@ class GuideTrack:
         m, shape = self.messages[i], self.grid.shape
         ext = native_kernels()
         try:
-            texts, box = (m["phi"], m["momentum"]), _box(m, shape)
-            if ext is not None and all(isinstance(t, str) and t.isascii() for t in texts):
-                # one native call: both fields into one buffer and d phi / dt (bit for bit)
+            box = _box(m, shape)
+            b = box or [0, 0, 0, *shape]
+            size = [b[a + 3] - b[a] for a in range(3)]
+            count = size[0] * size[1] * size[2]
+            if m["encoding"] == ATTACHED:
+                raw = zstandard.ZstdDecompressor().decompress(
+                    self.attachments[m["attachment"]], max_output_size=8 * count)
+                texts = None
+            else:
+                raw, texts = None, (m["phi"], m["momentum"])
+            if ext is not None and raw is not None:
+                # one native call: the values into one buffer and d phi / dt (bit for bit)
+                entry = ext.unpack_frame(raw, list(shape), float(self.grid.cell), box or [])
+            elif ext is not None and all(isinstance(t, str) and t.isascii() for t in texts):
                 entry = ext.decode_frame(*texts, list(shape), float(self.grid.cell),
                                          box or [])
             else:
-                b = box or [0, 0, 0, *shape]
-                size = [b[a + 3] - b[a] for a in range(3)]
-                count = size[0] * size[1] * size[2]
-                block = torch.cat([decode(texts[0], count), decode(texts[1], 3 * count)])
+                block = unpack_half(raw, 4 * count) if raw is not None else \
+                    torch.cat([decode(texts[0], count), decode(texts[1], 3 * count)])
                 f = torch.zeros(4, *shape)
                 f[:, b[0]:b[3], b[1]:b[4], b[2]:b[5]] = block.reshape(4, *size)
                 entry = (f, -self.divergence(f[1:]))
-        except (KeyError, TypeError, ValueError) as e:
+        except (KeyError, TypeError, ValueError, zstandard.ZstdError) as e:
             raise ValueError(f"guide frame {i} (t = {self.times[i]:.6g} s): malformed "
                              f"({e})") from None
         if len(self._decoded) >= 4:
@@ -245,8 +307,11 @@ def hermite_torch(f0: torch.Tensor, r0: torch.Tensor, f1: torch.Tensor, r1: torc
     return torch.cat([phi.clamp_min(0.0).unsqueeze(0), momentum])
 
 
-def track_from_guide_messages(messages: list[tuple[float, dict]]) -> GuideTrack:
-    """A track from decoded ``/guide`` messages (ValueError naming the first bad one)."""
+def track_from_guide_messages(messages: list[tuple[float, dict]],
+                              attachments: dict[str, bytes] | None = None) -> GuideTrack:
+    """A track from decoded ``/guide`` messages and the file's attachments their values are in
+    (ValueError naming the first bad one)."""
+    attachments = attachments or {}
     if not messages:
         raise ValueError(f"no guide frames (topic {GUIDE_TOPIC} is empty or missing: record the "
                          "preview with control.record's guide: true)")
@@ -260,8 +325,11 @@ def track_from_guide_messages(messages: list[tuple[float, dict]]) -> GuideTrack:
     for n, (_, m) in enumerate(messages):
         if not isinstance(m, dict) or m.get("grid") != first["grid"]:
             raise ValueError(f"guide frame {n}: its grid differs from the first frame's")
-        if m.get("encoding") != ENCODING:
+        if m.get("encoding") not in (ATTACHED, ENCODING):
             raise ValueError(f"guide frame {n}: unknown encoding {m.get('encoding')!r}")
+        if m["encoding"] == ATTACHED and m.get("attachment") not in attachments:
+            raise ValueError(f"guide frame {n}: its values, attachment "
+                             f"{m.get('attachment')!r}, are not in the file")
         try:
             times.append(float(m["time"]))
         except (KeyError, TypeError, ValueError) as e:
@@ -269,4 +337,4 @@ def track_from_guide_messages(messages: list[tuple[float, dict]]) -> GuideTrack:
         kept.append(m)
     if any(b <= a for a, b in zip(times, times[1:])):
         raise ValueError("guide frame times are not increasing")
-    return GuideTrack(times, grid, spacing, kept)
+    return GuideTrack(times, grid, spacing, kept, attachments)

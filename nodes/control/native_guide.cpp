@@ -202,7 +202,7 @@ Tensor deposit(Tensor x, Tensor v, std::vector<double> lo, double cell, double w
   const int64_t b_lo[3] = {box[0], box[1], box[2]};
   const int64_t b_hi[3] = {box[0] + box[3] - 1, box[1] + box[4] - 1, box[2] + box[5] - 1};
   const int K = static_cast<int>(std::ceil(w)) + 1;
-  Tensor out = torch::zeros({4, box[3], box[4], box[5]}, x.options());
+  Tensor out = torch::empty({4, box[3], box[4], box[5]}, x.options());
   const float* X = x.data_ptr<float>();
   const float* V = v.data_ptr<float>();
   const float fcell = static_cast<float>(cell), fw = static_cast<float>(w);
@@ -211,12 +211,14 @@ Tensor deposit(Tensor x, Tensor v, std::vector<double> lo, double cell, double w
                         static_cast<float>(lo[2])};
   // the particles in two fixed halves, each into its own grid, then summed: the same result at
   // any thread count (GuideGrid.deposit_torch sums the same halves)
-  Tensor second = torch::zeros_like(out);
+  // (each zeroed by the thread that fills it; the sum written by both threads)
+  Tensor second = torch::empty_like(out);
   float* const half_grids[2] = {out.data_ptr<float>(), second.data_ptr<float>()};
   const int64_t bounds[3] = {0, N / 2, N};
   at::parallel_for(0, 2, 1, [&](int64_t hb, int64_t he) {
   for (int64_t half = hb; half < he; ++half) {
   float* o = half_grids[half];
+  std::fill(o, o + 4 * cells, 0.0f);
   std::vector<float> ov(3 * K);
   std::vector<int64_t> id(3 * K);
   for (int64_t p = bounds[half]; p < bounds[half + 1]; ++p) {
@@ -244,7 +246,11 @@ Tensor deposit(Tensor x, Tensor v, std::vector<double> lo, double cell, double w
   }
   }
   });
-  out.add_(second);
+  float* O = half_grids[0];
+  const float* S2 = half_grids[1];
+  at::parallel_for(0, 4 * cells, 16384, [&](int64_t b, int64_t e) {
+    for (int64_t q = b; q < e; ++q) O[q] += S2[q];
+  });
   return out;
 }
 
@@ -364,11 +370,10 @@ Tensor sample(Tensor f, Tensor x, std::vector<double> lo, double cell) {
   return out;
 }
 
-// u = M / phi where phi >= floor, else 0 (guide_solve.low_pass_velocity): a cell's
-// low-pass velocity component from its phi and momentum component m
-inline float low_pass(float phi, float m, float floor) {
-  return phi >= floor ? m / std::max(phi, floor) : 0.0f;
-}
+// 1 / phi where phi >= floor, else 0: a cell's low-pass velocity u = M / phi
+// (guide_solve.low_pass_velocity) is then M times it, each component (one division a cell,
+// not three: float32 rounding apart from the torch body's quotient)
+inline float inverse_phi(float phi, float floor) { return phi >= floor ? 1.0f / phi : 0.0f; }
 
 // Cells [lo, hi) per axis of a grid: the box a block of fields covers, or the cells outside
 // which a field is zero.
@@ -441,7 +446,7 @@ std::tuple<Tensor, Tensor, std::vector<double>> guide_sources(
   const float *L = lr.data_ptr<float>(), *H = hr.data_ptr<float>(), *W = w.data_ptr<float>();
   float *A = a.data_ptr<float>(), *R = rhs.data_ptr<float>();
   const float fa = static_cast<float>(a_floor), fl = static_cast<float>(phi_floor);
-  const float fchi = static_cast<float>(chi_full), rate = static_cast<float>(rate_x);
+  const float inv_chi = static_cast<float>(1.0 / chi_full), rate = static_cast<float>(rate_x);
   std::vector<std::array<double, 4>> plane_sums(m[0], {0.0, 0.0, 0.0, 0.0});
   const float none[4] = {0.0f, 0.0f, 0.0f, 0.0f};
   // the coarse x planes wholly outside the work box hold the floor and no source; the threads
@@ -493,12 +498,12 @@ std::tuple<Tensor, Tensor, std::vector<double>> guide_sources(
               sum_r += we * rate;
               s[0] += std::fabs(we);
               s[1] += static_cast<double>(wc * pl);
-              const float chi = std::min(std::max(pl / fchi, 0.0f), 1.0f);
+              const float chi = std::min(std::max(pl * inv_chi, 0.0f), 1.0f);
               const float wv = (wc * chi) * ph;
+              const float il = inverse_phi(pl, fl), ih = inverse_phi(ph, fl);
               float du2 = 0.0f;
               for (int k3 = 0; k3 < 3; ++k3) {
-                const float du = low_pass(pl, L[(k3 + 1) * cells + c], fl)
-                                 - low_pass(ph, h[k3 + 1], fl);
+                const float du = L[(k3 + 1) * cells + c] * il - h[k3 + 1] * ih;
                 du2 += du * du;
               }
               s[2] += wv;
@@ -570,7 +575,8 @@ std::tuple<Tensor, double> guide_velocity(Tensor lr, Tensor hr, std::vector<int6
   float* D = dv.data_ptr<float>();
   const float *L = lr.data_ptr<float>(), *H = hr.data_ptr<float>();
   const float *W = w.data_ptr<float>(), *S = s.data_ptr<float>();
-  const float fl = static_cast<float>(phi_floor), fchi = static_cast<float>(chi_full);
+  const float fl = static_cast<float>(phi_floor);
+  const float inv_chi = static_cast<float>(1.0 / chi_full);
   const float fb = static_cast<float>(beta), fmax = static_cast<float>(max_speed);
   const float fcell = static_cast<float>(cell);
   // psi on the fine cells of the block and one cell around it (within the grid)
@@ -644,10 +650,10 @@ std::tuple<Tensor, double> guide_velocity(Tensor lr, Tensor hr, std::vector<int6
                                       * S[c]);
         }
         const float pl = L[c], ph = H[q];
-        const float wchi = W[c] * std::min(std::max(pl / fchi, 0.0f), 1.0f);
+        const float wchi = W[c] * std::min(std::max(pl * inv_chi, 0.0f), 1.0f);
+        const float il = inverse_phi(pl, fl), ih = inverse_phi(ph, fl);
         for (int a = 0; a < 3; ++a) {
-          const float du = low_pass(pl, L[(a + 1) * cells + c], fl)
-                           - low_pass(ph, H[(a + 1) * hcells + q], fl);
+          const float du = L[(a + 1) * cells + c] * il - H[(a + 1) * hcells + q] * ih;
           D[a * hcells + q] = fb * (wchi * du + S[c] * g[a]);
         }
         D[3 * hcells + q] = S[c];
@@ -801,39 +807,28 @@ Tensor decode_half(const std::string& text, int64_t count) {
   return out;
 }
 
-// One guide frame: (fields (4, nx, ny, nz) decoded from the phi and momentum texts,
-// d phi / dt = -div M by torch.gradient's differences: central inside, one-sided at the faces,
-// 0 along an axis of one cell; the axes summed x, y, z as GuideTrack.divergence). ``box``
-// (i0, j0, k0, i1, j1, k1), empty for the whole grid: the texts hold only the cells
-// [i0, i1) x [j0, j1) x [k0, k1), every other cell is zero (guide_track.active_box).
-std::tuple<Tensor, Tensor> decode_frame(const std::string& phi, const std::string& momentum,
-                                        std::vector<int64_t> shape, double cell,
-                                        std::vector<int64_t> box) {
-  TORCH_CHECK(shape.size() == 3, "shape: three values");
+// One guide frame from its values over ``box`` (block: phi, then the three components of M,
+// each (i1 - i0, j1 - j0, k1 - k0) in C order; box empty: the whole grid): (fields
+// (4, nx, ny, nz), zero outside the box, and d phi / dt = -div M by torch.gradient's
+// differences: central inside, one-sided at the faces, 0 along an axis of one cell; the axes
+// summed x, y, z as GuideTrack.divergence, over the box and a cell around it, zero beyond).
+std::tuple<Tensor, Tensor> frame_from_block(const float* block, std::vector<int64_t> shape,
+                                            double cell, std::vector<int64_t> box) {
   const int64_t nx = shape[0], ny = shape[1], nz = shape[2], n = nx * ny * nz;
   Tensor f = torch::empty({4, nx, ny, nz}, torch::kFloat);
   float* F = f.data_ptr<float>();
   if (box.empty()) {
-    decode_half_into(phi, n, F);
-    decode_half_into(momentum, 3 * n, F + n);
+    std::copy(block, block + 4 * n, F);
   } else {
-    if (box.size() != 6) throw pybind11::value_error("box: six values");
-    const int64_t i0 = box[0], j0 = box[1], k0 = box[2], i1 = box[3], j1 = box[4], k1 = box[5];
-    if (!(0 <= i0 && i0 <= i1 && i1 <= nx && 0 <= j0 && j0 <= j1 && j1 <= ny && 0 <= k0 &&
-          k0 <= k1 && k1 <= nz))
-      throw pybind11::value_error("box: outside the grid");
-    const int64_t bx = i1 - i0, by = j1 - j0, bz = k1 - k0, m = bx * by * bz;
-    std::vector<float> block(4 * m);
-    decode_half_into(phi, m, block.data());
-    decode_half_into(momentum, 3 * m, block.data() + m);
+    const int64_t i0 = box[0], j0 = box[1], k0 = box[2];
+    const int64_t bx = box[3] - i0, by = box[4] - j0, bz = box[5] - k0;
     std::fill(F, F + 4 * n, 0.0f);
     for (int64_t c = 0; c < 4; ++c)
       for (int64_t i = 0; i < bx; ++i)
         for (int64_t j = 0; j < by; ++j)
-          std::copy_n(block.data() + ((c * bx + i) * by + j) * bz, bz,
+          std::copy_n(block + ((c * bx + i) * by + j) * bz, bz,
                       F + c * n + ((i0 + i) * ny + (j0 + j)) * nz + k0);
   }
-  // -div M over the box and a cell around it (beyond them M and its differences are zero)
   int64_t lo[3] = {0, 0, 0}, hi[3] = {nx, ny, nz};
   if (!box.empty())
     for (int a = 0; a < 3; ++a) {
@@ -855,6 +850,71 @@ std::tuple<Tensor, Tensor> decode_frame(const std::string& phi, const std::strin
         }
   });
   return {f, rate};
+}
+
+// the number of values a frame over ``box`` holds per field (the whole grid: box empty),
+// the box checked to lie in the grid
+int64_t frame_cells(const std::vector<int64_t>& shape, const std::vector<int64_t>& box) {
+  TORCH_CHECK(shape.size() == 3, "shape: three values");
+  if (box.empty()) return shape[0] * shape[1] * shape[2];
+  if (box.size() != 6) throw pybind11::value_error("box: six values");
+  for (int a = 0; a < 3; ++a)
+    if (!(0 <= box[a] && box[a] <= box[3 + a] && box[3 + a] <= shape[a]))
+      throw pybind11::value_error("box: outside the grid");
+  return (box[3] - box[0]) * (box[4] - box[1]) * (box[5] - box[2]);
+}
+
+// One guide frame decoded from its phi and momentum texts (float16-le-base64; ``box``
+// (i0, j0, k0, i1, j1, k1), empty for the whole grid: the texts hold only those cells, every
+// other cell is zero, guide_track.active_box): frame_from_block.
+std::tuple<Tensor, Tensor> decode_frame(const std::string& phi, const std::string& momentum,
+                                        std::vector<int64_t> shape, double cell,
+                                        std::vector<int64_t> box) {
+  const int64_t m = frame_cells(shape, box);
+  std::vector<float> block(4 * m);
+  decode_half_into(phi, m, block.data());
+  decode_half_into(momentum, 3 * m, block.data() + m);
+  return frame_from_block(block.data(), shape, cell, box);
+}
+
+// float16 little-endian values of f (float32, C order), byte-shuffled: every value's low
+// byte, then every value's high byte (the sign, exponent and top mantissa bits vary slowly
+// over a smooth field: zstd compresses them well). The /guide record's attached encoding.
+pybind11::bytes pack_half(Tensor f) {
+  TORCH_CHECK(f.scalar_type() == torch::kFloat && f.device().is_cpu(), "float32 on the CPU");
+  f = f.contiguous();
+  const int64_t n = f.numel();
+  const float* x = f.data_ptr<float>();
+  std::string out(2 * n, '\0');
+  at::parallel_for(0, n, 8192, [&](int64_t b, int64_t e) {
+    for (int64_t i = b; i < e; ++i) {
+      const uint16_t h = c10::Half(x[i]).x;
+      out[i] = static_cast<char>(h & 0xff);
+      out[n + i] = static_cast<char>(h >> 8);
+    }
+  });
+  return pybind11::bytes(out);
+}
+
+// One guide frame from its byte-shuffled float16 values (pack_half of phi and M over
+// ``box``, one after the other): frame_from_block.
+std::tuple<Tensor, Tensor> unpack_frame(pybind11::bytes raw, std::vector<int64_t> shape,
+                                        double cell, std::vector<int64_t> box) {
+  const int64_t m = frame_cells(shape, box), count = 4 * m;
+  char* data = nullptr;
+  Py_ssize_t size = 0;
+  if (PyBytes_AsStringAndSize(raw.ptr(), &data, &size) != 0) throw pybind11::error_already_set();
+  if (size != 2 * count)
+    throw pybind11::value_error("a frame holds " + std::to_string(size / 2) +
+                                " values, its box " + std::to_string(count));
+  const unsigned char* u = reinterpret_cast<const unsigned char*>(data);
+  std::vector<float> block(count);
+  at::parallel_for(0, count, 8192, [&](int64_t b, int64_t e) {
+    for (int64_t i = b; i < e; ++i)
+      block[i] = static_cast<float>(
+          at::Half(static_cast<uint16_t>(u[i] | (u[count + i] << 8)), at::Half::from_bits()));
+  });
+  return frame_from_block(block.data(), shape, cell, box);
 }
 
 void decode_half_into(const std::string& text, int64_t count, float* o) {
@@ -913,6 +973,8 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("guide_velocity", &guide_velocity);
   m.def("decode_half", &decode_half);
   m.def("decode_frame", &decode_frame);
+  m.def("pack_half", &pack_half);
+  m.def("unpack_frame", &unpack_frame);
   m.def("encode_half", &encode_half);
   m.def("region_weights", &region_weights);
   m.def("hermite", &hermite);

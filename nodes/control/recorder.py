@@ -21,7 +21,8 @@ from pydantic import Field
 
 from sphgraph.graph import Node, NodeParams, Port
 from sphgraph.nodes.control.guide_grid import grid_threads, region_grid
-from sphgraph.nodes.control.guide_track import GUIDE_SCHEMA, GUIDE_SCHEMA_NAME, guide_message
+from sphgraph.nodes.control.guide_track import (ATTACHMENT_MEDIA_TYPE, GUIDE_SCHEMA,
+                                                GUIDE_SCHEMA_NAME, guide_record)
 from sphgraph.nodes.control.keyframes import KEYFRAME_SCHEMA, KEYFRAME_SCHEMA_NAME, \
     keyframe_message
 from sphgraph.nodes.control.points import MATCH_POINTS, MatchPoints
@@ -73,6 +74,7 @@ class KeyframeRecorder(Node):
         self.recorded = 0
         self.guide = None
         if self.params.guide:
+            self.output = ctx.output
             self.guide = ctx.output.channel(GUIDE_TOPIC, GUIDE_SCHEMA_NAME, GUIDE_SCHEMA)
             self.guide_clock = FrameClock(self.params.guide_rate)
         self.grid = None
@@ -131,5 +133,9 @@ class KeyframeRecorder(Node):
                                 "use a larger guide_cell", "guide_cell")
         with grid_threads(p.x.device):
             f = self.grid.fields(p.x, p.v, p.cell_side)
-        self.guide.write(p.time, guide_message(p.time, p.step, p.spacing, self.grid, f))
+        name = f"{GUIDE_TOPIC}/{self.guided}"
+        message, values = guide_record(p.time, p.step, p.spacing, self.grid, f, name)
+        # the values first: a file cut after the message holds them whole
+        self.output.attachment(name, values, p.time, ATTACHMENT_MEDIA_TYPE)
+        self.guide.write(p.time, message)
         self.guided += 1

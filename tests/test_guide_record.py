@@ -1,0 +1,149 @@
+"""The /guide record with its values in MCAP attachments (nodes/control/guide_track.py): the
+packed float16 bytes natively and by numpy alike, a frame decoded from its attachment bit for
+bit the float16 rounding of the fields and the base64 form's frame, the message valid against
+its registered schema, the write-then-read round trip through a real file, and the failures:
+a missing or corrupt attachment, a file cut short, a flipped byte."""
+import jsonschema
+import numpy as np
+import pytest
+import torch
+import zstandard
+
+from sphgraph.nodes.control import guide_track
+from sphgraph.nodes.control.guide_grid import GuideGrid
+from sphgraph.nodes.control.guide_track import (ATTACHED, ATTACHMENT_MEDIA_TYPE, GUIDE_SCHEMA,
+                                                guide_message, guide_record, pack_half,
+                                                track_from_guide_messages)
+from sphgraph.runtime.context import Context
+from sphgraph.runtime.mcap_output import McapOutput, NullOutput
+from sphgraph.runtime.mcap_read import recover_messages
+
+SHAPE = (20, 9, 13)
+GRID = GuideGrid((0.0, 0.0, 0.0), 0.0227, SHAPE, 0.0227, None)
+
+
+def fields(seed, lo=(3, 0, 5), hi=(17, 6, 12)):
+    """Fields zero outside [lo, hi), with float16's specials inside (a -0, a subnormal, the
+    largest value, a rounding tie)."""
+    g = torch.Generator().manual_seed(seed)
+    f = torch.zeros(4, *SHAPE)
+    box = (slice(None),) + tuple(slice(a, b) for a, b in zip(lo, hi))
+    f[box] = torch.rand(4, *[b - a for a, b in zip(lo, hi)], generator=g) * 3.0 - 1.0
+    f[(1, *lo)] = -0.0
+    f[(2, lo[0] + 1, lo[1], lo[2])] = 6e-8
+    f[(3, lo[0] + 2, lo[1], lo[2])] = 65504.0
+    f[(0, lo[0] + 3, lo[1], lo[2])] = 1.0 + 2 ** -11
+    return f
+
+
+@pytest.mark.parametrize("count", [0, 1, 7, 10_001])
+def test_packed_float16_bytes_are_numpys_bit_for_bit(count, monkeypatch):
+    f = torch.randn(count, generator=torch.Generator().manual_seed(count)) * 100.0
+    if count > 5:
+        f[:5] = torch.tensor([-0.0, 6e-8, 65504.0, 70000.0, 1.0 + 2 ** -11])
+    native = pack_half(f)
+    monkeypatch.setenv("SPHGRAPH_NATIVE", "0")
+    with np.errstate(over="ignore"):           # 70000: float16's inf
+        want = np.ascontiguousarray(f.numpy().astype("<f2").view(np.uint8).reshape(-1, 2).T)
+    assert pack_half(f) == native == want.tobytes()
+    assert torch.equal(guide_track.unpack_half(native, count).view(torch.int32),
+                       f.half().float().view(torch.int32))
+
+
+@pytest.mark.parametrize("native_on", [True, False])
+def test_an_attached_frame_decodes_to_the_float16_fields_bit_for_bit(native_on, monkeypatch):
+    """Its fields are the float16 rounding of what was recorded, everywhere (a -0 kept), and
+    fields and d phi / dt are those of the same frame written as base64 text."""
+    if not native_on:
+        monkeypatch.setenv("SPHGRAPH_NATIVE", "0")
+    f = fields(1)
+    m, data = guide_record(0.01, 3, 0.045, GRID, f, "/guide/0")
+    assert m["encoding"] == ATTACHED and m["attachment"] == "/guide/0" and "phi" not in m
+    assert m["box"] == [[3, 0, 5], [17, 6, 12]]
+    got_f, got_r = track_from_guide_messages([(0.01, m)], {"/guide/0": data})._frame(0)
+    old_f, old_r = track_from_guide_messages([(0.01, guide_message(0.01, 3, 0.045, GRID, f))]
+                                             )._frame(0)
+    rounded = f.half().float()
+    assert torch.equal(got_f.view(torch.int32), rounded.view(torch.int32))
+    assert torch.equal(got_f.view(torch.int32), old_f.view(torch.int32))
+    assert torch.equal(got_r, old_r) and bool(got_r.abs().max() > 0)
+    # compressed: the packed values are smaller than the 8 bytes a cell's four float16 take
+    assert len(data) < 8 * 14 * 6 * 7
+
+
+def test_the_message_is_valid_against_its_registered_schema():
+    m, _ = guide_record(0.0, 0, 0.045, GRID, fields(2), "/guide/0")
+    jsonschema.validate(m, GUIDE_SCHEMA)
+    jsonschema.validate(guide_message(0.0, 0, 0.045, GRID, fields(2)), GUIDE_SCHEMA)
+    with pytest.raises(jsonschema.ValidationError):
+        jsonschema.validate({k: v for k, v in m.items() if k != "attachment"}, GUIDE_SCHEMA)
+
+
+def test_a_missing_or_corrupt_attachment_is_a_clear_error():
+    m, data = guide_record(0.0, 0, 0.045, GRID, fields(3), "/guide/0")
+    with pytest.raises(ValueError, match="guide frame 0: its values, attachment '/guide/0', "
+                                         "are not in the file"):
+        track_from_guide_messages([(0.0, m)], {})
+    for bad in (b"not zstd", zstandard.ZstdCompressor().compress(b"\0" * 10)):
+        with pytest.raises(ValueError, match="guide frame 0 .*malformed"):
+            track_from_guide_messages([(0.0, m)], {"/guide/0": bad})._frame(0)
+
+
+def write_frames(out_dir, count):
+    """A file with ``count`` guide frames written as the recorder writes them (each frame's
+    attachment, then its message), one per chunk."""
+    frames = [fields(10 + k) for k in range(count)]
+    with McapOutput(out_dir, {}, chunk_size=1) as out:
+        ch = out.channel("/guide", guide_track.GUIDE_SCHEMA_NAME, GUIDE_SCHEMA)
+        for k, f in enumerate(frames):
+            name = f"/guide/{k}"
+            m, data = guide_record(0.01 * k, k, 0.045, GRID, f, name)
+            out.attachment(name, data, 0.01 * k, ATTACHMENT_MEDIA_TYPE)
+            ch.write(0.01 * k, m)
+            out.attachment(f"other/{k}", b"unrelated", 0.01 * k, "text/plain")
+    return frames, out_dir / "run.mcap"
+
+
+def read(path):
+    ctx = Context(device=torch.device("cpu"), seed=0, output=NullOutput(), end_time=1.0)
+    messages, attached, damage = ctx.read_log(str(path), ["/guide"], "/guide/")
+    return track_from_guide_messages(messages["/guide"], attached), attached, damage
+
+
+def test_frames_written_to_a_file_read_back_bit_for_bit(tmp_path):
+    frames, path = write_frames(tmp_path / "r", 3)
+    track, attached, damage = read(path)
+    assert damage is None and sorted(attached) == ["/guide/0", "/guide/1", "/guide/2"]
+    assert track.times == [0.0, 0.01, 0.02]
+    for k, f in enumerate(frames):
+        assert torch.equal(track.frame(k).view(torch.int32), f.half().float().view(torch.int32))
+
+
+def test_a_preview_cut_short_keeps_its_whole_frames(tmp_path):
+    """Cut inside the last attachment: the frames before it are read, and a message is never
+    recovered without its values (they are written first)."""
+    frames, path = write_frames(tmp_path / "r", 3)
+    raw = path.read_bytes()
+    last = raw.rfind(b"/guide/2")          # the index or the record: the record comes first
+    cut = raw.find(b"/guide/2")
+    assert 0 < cut < last
+    path.write_bytes(raw[:cut + 100])
+    track, attached, damage = read(path)
+    assert damage is not None and "truncated" in damage
+    assert "/guide/2" not in attached and len(track.times) == 2
+    assert torch.equal(track.frame(1).view(torch.int32),
+                       frames[1].half().float().view(torch.int32))
+
+
+def test_a_flipped_byte_in_an_attachment_is_noticed(tmp_path):
+    _, path = write_frames(tmp_path / "r", 2)
+    raw = bytearray(path.read_bytes())
+    at = raw.find(b"/guide/1") + 60          # inside the record's data
+    raw[at] ^= 0xFF
+    path.write_bytes(bytes(raw))
+    rec = recover_messages(path, ["/guide"], attachments="/guide/")
+    list(rec)
+    assert "/guide/1" not in rec.attachments and "/guide/0" in rec.attachments
+    assert any("attachment '/guide/1': CRC mismatch" in why for _, why in rec.report.bad_chunks)
+    with pytest.raises(ValueError, match="guide frame 1: its values"):
+        read(path)
