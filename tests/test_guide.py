@@ -11,6 +11,7 @@ import torch
 
 from sphgraph.graph.loader import graph_from_dict
 from sphgraph.nodes.control.guide_grid import GuideGrid, decode, encode, region_weights
+from sphgraph.nodes.control.guide_block import Block
 from sphgraph.nodes.control.guide_solve import guide_correction
 from sphgraph.nodes.dfsph import density_rate
 from sphgraph.runtime.cli import main
@@ -88,8 +89,8 @@ def displaced(d, tau_x=0.1, reach=2.0, cell=0.01, coarsening=1):
     lr = g.fields(*box((0.05, 0.05, 0.05), (0.15, 0.15, 0.15), 0.01), 0.01)
     x, v = box((0.05, 0.05, 0.05), (0.15, 0.15, 0.15), 0.005, (d, 0.0, 0.0))
     hr = g.fields_block(x, v, 0.005)
-    c = guide_correction(g, lr, ((0, 0, 0), g.shape), hr, torch.ones(2, n, n, n), 1.0,
-                         1.0 / tau_x, reach, 10.0, 1e-3, 500, coarsening)
+    c = guide_correction(g, Block(lr), hr, torch.ones(2, n, n, n), 1.0, 1.0 / tau_x, reach,
+                         10.0, 1e-3, 500, coarsening)
     return g, c, x, v
 
 

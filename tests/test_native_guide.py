@@ -206,15 +206,14 @@ def prolong(psi, factor, shape):
 
 
 def blocks(shape, seed):
-    """lr zero outside an lr box and hr zero outside its block (start, stop), one of them
-    touching the grid's faces, and the whole-grid fields they stand for."""
+    """(lr, hr, w, s): the preview's and the HR fields as blocks (zero outside them), one of
+    them touching the grid's faces."""
     lr, hr, w, s = guide_fields(shape, seed)
     lr_box = (tuple(n // 4 for n in shape), tuple(max(n // 4 + 1, n - n // 3) for n in shape))
     start = tuple(n // 3 for n in shape)
     stop = tuple(max(a + 1, n) for a, n in zip(start, shape))
-    lr = Block.crop(lr, *lr_box).whole(shape)
-    hr_block = Block.crop(hr, start, stop)
-    return lr, lr_box, hr_block, hr_block.whole(shape), w, s
+    lr_block, hr_block = Block.crop(lr, *lr_box), Block.crop(hr, start, stop)
+    return lr_block, hr_block, w, s
 
 
 @pytest.mark.parametrize("shape", [(72, 18, 26), (5, 1, 7), (2, 2, 2), (31, 12, 9)])
@@ -226,13 +225,14 @@ def test_native_correction_terms_are_the_torch_terms(ext, shape, factor, rate_x)
     its gradient and the velocity change over the HR block alone: the torch terms over the
     whole grid, restricted and cropped."""
     factor = min(factor, *shape)
-    lr, lr_box, block, hr, w, s = blocks(shape, seed=sum(shape) + factor)
-    work = hull(lr_box, (block.start, block.stop))
+    lb, block, w, s = blocks(shape, seed=sum(shape) + factor)
+    lr, hr = lb.whole(shape), block.whole(shape)
+    work = hull((lb.start, lb.stop), (block.start, block.stop))
     a_t, rhs_t, sums_t = guide_solve.sources_torch(lr, hr, w, rate_x)
     a_t, rhs_t = restrict(a_t, factor), restrict(rhs_t, factor)
-    a_n, rhs_n, sums_n = ext.guide_sources(lr, block.values, list(block.start), w,
-                                           [*work[0], *work[1]], factor, rate_x,
-                                           guide_solve.A_FLOOR, guide_grid.PHI_FLOOR,
+    a_n, rhs_n, sums_n = ext.guide_sources(lb.values, list(lb.start), block.values,
+                                           list(block.start), w, [*work[0], *work[1]], factor,
+                                           rate_x, guide_solve.A_FLOOR, guide_grid.PHI_FLOOR,
                                            guide_solve.CHI_FULL)
     if factor == 1:
         assert torch.equal(a_n, a_t)
@@ -245,7 +245,8 @@ def test_native_correction_terms_are_the_torch_terms(ext, shape, factor, rate_x)
     for p, speed in [(None, 1.0), (psi, 1e3), (psi, 0.3)]:       # none, unclamped, clamped
         fine = None if p is None else prolong(p, factor, shape)
         dv_t, gs_t = guide_solve.velocity_torch(grid, lr, hr, w, s, fine, 0.4, speed)
-        dv_n, big_n = ext.guide_velocity(lr, block.values, list(block.start), w, s,
+        dv_n, big_n = ext.guide_velocity(lb.values, list(lb.start), block.values,
+                                         list(block.start), w, s,
                                          torch.empty(0) if p is None else p, factor,
                                          grid.cell, 0.4, speed, guide_grid.PHI_FLOOR,
                                          guide_solve.CHI_FULL)
@@ -266,25 +267,27 @@ def test_a_coarse_cell_beyond_the_fluid_is_the_floor_and_no_source(ext):
     shape = (20, 10, 12)
     lr = torch.zeros(4, *shape)
     lr[0, 2:5, 2:5, 2:5] = 0.8
+    lb = Block.crop(lr, (2, 2, 2), (5, 5, 5))
     block = Block(torch.zeros(4, 3, 3, 3), (3, 3, 3))
     w = torch.ones(shape)
-    a, rhs, sums = ext.guide_sources(lr, block.values, [3, 3, 3], w, [2, 2, 2, 6, 6, 6], 2,
-                                     10.0, guide_solve.A_FLOOR, guide_grid.PHI_FLOOR,
-                                     guide_solve.CHI_FULL)
+    a, rhs, sums = ext.guide_sources(lb.values, [2, 2, 2], block.values, [3, 3, 3], w,
+                                     [2, 2, 2, 6, 6, 6], 2, 10.0, guide_solve.A_FLOOR,
+                                     guide_grid.PHI_FLOOR, guide_solve.CHI_FULL)
     assert a.shape == (10, 5, 6)
     assert float(a[5:].min()) == float(a[5:].max()) == pytest.approx(guide_solve.A_FLOOR)
     assert not bool(rhs[5:].any()) and float(rhs[1, 1, 1]) == pytest.approx(-0.8 * 10.0)
     assert sums[0] == pytest.approx(27 * 0.8, rel=1e-6)       # sum |W e|: the LR fluid alone
-    with pytest.raises(RuntimeError, match="must hold hr's block"):
-        ext.guide_sources(lr, block.values, [3, 3, 3], w, [4, 4, 4, 6, 6, 6], 2, 10.0,
-                          guide_solve.A_FLOOR, guide_grid.PHI_FLOOR, guide_solve.CHI_FULL)
+    for work in ([4, 4, 4, 6, 6, 6], [2, 2, 2, 5, 5, 5]):      # not holding hr's, lr's block
+        with pytest.raises(RuntimeError, match="must hold hr's block and lr's"):
+            ext.guide_sources(lb.values, [2, 2, 2], block.values, [3, 3, 3], w, work, 2, 10.0,
+                              guide_solve.A_FLOOR, guide_grid.PHI_FLOOR, guide_solve.CHI_FULL)
 
 
 def test_native_guide_correction_is_the_torch_correction(ext, monkeypatch):
     shape = (40, 16, 18)
-    lr, lr_box, block, _, w, s = blocks(shape, seed=11)
+    lb, block, w, s = blocks(shape, seed=11)
     grid = GuideGrid((0.0, 0.0, 0.0), 0.0227, shape, 0.0227, None)
-    args = (grid, lr, lr_box, block, torch.stack([w, s]), 0.3, 125.0, 0.23, 1.0, 1e-4, 500)
+    args = (grid, lb, block, torch.stack([w, s]), 0.3, 125.0, 0.23, 1.0, 1e-4, 500)
     got = guide_solve.guide_correction(*args, coarsening=2)
     monkeypatch.setenv("SPHGRAPH_NATIVE", "0")
     want = guide_solve.guide_correction(*args, coarsening=2)
@@ -350,12 +353,12 @@ def test_the_split_kernels_give_the_same_result_at_any_thread_count(ext):
     def run():
         return (grid.smooth(lr), grid.sample(lr, x), ext.hermite(lr, w, hr, s, c),
                 grid.deposit(x, torch.ones_like(x), 0.0323),
-                ext.guide_velocity(lr, hr, [0, 0, 0], w, s, psi, 1, grid.cell, 0.3, 0.5,
-                                   guide_grid.PHI_FLOOR, guide_solve.CHI_FULL)[0],
-                ext.guide_velocity(lr, hr[:, 10:80, 5:30], [10, 5, 0], w, s,
+                ext.guide_velocity(lr, [0, 0, 0], hr, [0, 0, 0], w, s, psi, 1, grid.cell, 0.3,
+                                   0.5, guide_grid.PHI_FLOOR, guide_solve.CHI_FULL)[0],
+                ext.guide_velocity(lr[:, 5:70], [5, 0, 0], hr[:, 10:80, 5:30], [10, 5, 0], w, s,
                                    psi[::2, ::2, ::2].contiguous(), 2, grid.cell, 0.3, 0.5,
                                    guide_grid.PHI_FLOOR, guide_solve.CHI_FULL)[0],
-                *ext.guide_sources(lr, hr, [0, 0, 0], w, [0, 0, 0, *shape], 2, 50.0,
+                *ext.guide_sources(lr, [0, 0, 0], hr, [0, 0, 0], w, [0, 0, 0, *shape], 2, 50.0,
                                    guide_solve.A_FLOOR, guide_grid.PHI_FLOOR,
                                    guide_solve.CHI_FULL)[:2])
 

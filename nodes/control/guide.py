@@ -138,9 +138,8 @@ class Guide(KeyframeController):
         hr = grid.fields_block(p.x, p.v, p.cell_side)
         region = self._region(t, p.x.device)
         length = q.reach or 10.0 * grid.sigma
-        c = guide_correction(grid, lr, self.guide.box_at(t), hr, region, beta, rate_x, length,
-                             q.max_speed, q.solver_tolerance, q.solver_iterations,
-                             self.coarsening)
+        c = guide_correction(grid, lr, hr, region, beta, rate_x, length, q.max_speed,
+                             q.solver_tolerance, q.solver_iterations, self.coarsening)
         if self.updates == 0 and c.occupancy_error > MISMATCH:
             raise NodeError(self.id, f"{q.keyframes}: the preview's fluid and this run's differ "
                             f"by {c.occupancy_error:.2f} (occupancy, 0 = same, 2 = disjoint) in "

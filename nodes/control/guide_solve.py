@@ -215,13 +215,13 @@ def velocity_torch(grid: GuideGrid, lr: torch.Tensor, hr: torch.Tensor, w: torch
     return beta * (w * chi * du + s * g), magnitude(g, 0) * s
 
 
-def guide_correction(grid: GuideGrid, lr: torch.Tensor, lr_box, hr: Block, region: torch.Tensor,
+def guide_correction(grid: GuideGrid, lr: Block, hr: Block, region: torch.Tensor,
                      beta: float, rate_x: float, length: float, max_speed: float,
                      tolerance: float, max_iterations: int,
                      coarsening: int = 1) -> GuideCorrection:
-    """The grid correction of one update (module docstring). ``lr``: (4, nx, ny, nz) the
-    preview's smoothed fields, zero outside the cells ``lr_box`` = (start, stop); ``hr``: the
-    HR run's (:meth:`GuideGrid.fields_block`); ``region``: (W, S); ``beta``: the velocity
+    """The grid correction of one update (module docstring). ``lr``: the preview's smoothed
+    fields (:meth:`GuideTrack.at`); ``hr``: the HR run's (:meth:`GuideGrid.fields_block`);
+    each a :class:`Block`, zero outside it; ``region``: (W, S); ``beta``: the velocity
     term's fraction for this update (0 .. 1); ``rate_x`` = 1 / tau_x [1/s] (0: no position
     term); ``max_speed`` clamps |g|; ``coarsening``: the position term's solve on the grid
     coarsened by this whole factor. The velocity change (and S) comes back over hr's block:
@@ -234,22 +234,22 @@ def guide_correction(grid: GuideGrid, lr: torch.Tensor, lr_box, hr: Block, regio
     (:func:`sources_torch`, :func:`coarsened_screened_poisson`, :func:`velocity_torch`, some
     forty tensor operations over the whole grid: 12 ms an update on the obstacle's 260 000
     cells) is their reference, float32 rounding apart (tests/test_native_guide.py)."""
-    ext = native_kernels() if lr.device.type == "cpu" else None
-    lr = lr.float().contiguous()
+    ext = native_kernels() if lr.values.device.type == "cpu" else None
     w, s = region[0].float().contiguous(), region[1].float().contiguous()
     factor = max(1, min(coarsening, *grid.shape))
     if ext is None:
-        return _correction_torch(grid, lr, hr, w, s, beta, rate_x, length, max_speed, tolerance,
-                                 max_iterations, factor)
+        return _correction_torch(grid, lr.whole(grid.shape).float(), hr, w, s, beta, rate_x,
+                                 length, max_speed, tolerance, max_iterations, factor)
+    lv, ls = lr.values.float().contiguous(), list(lr.start)
     values, start = hr.values.float().contiguous(), list(hr.start)
-    work = hull(tuple(lr_box), (hr.start, hr.stop))
-    a, rhs, sums = ext.guide_sources(lr, values, start, w, [*work[0], *work[1]], factor,
+    work = hull((lr.start, lr.stop), (hr.start, hr.stop))
+    a, rhs, sums = ext.guide_sources(lv, ls, values, start, w, [*work[0], *work[1]], factor,
                                      float(rate_x), A_FLOOR, PHI_FLOOR, CHI_FULL)
     psi, it, res, conv = None, 0, 0.0, True
     if rate_x > 0:
         sol = screened_poisson(a, rhs, grid.cell * factor, length, tolerance, max_iterations)
         psi, it, res, conv = sol.psi, sol.iterations, sol.residual, sol.converged
-    dv, largest = ext.guide_velocity(lr, values, start, w, s,
+    dv, largest = ext.guide_velocity(lv, ls, values, start, w, s,
                                      torch.empty(0) if psi is None else psi, factor,
                                      float(grid.cell), float(beta), float(max_speed),
                                      PHI_FLOOR, CHI_FULL)

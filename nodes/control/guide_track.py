@@ -45,7 +45,7 @@ import numpy as np
 import torch
 import zstandard
 
-from sphgraph.nodes.control.guide_block import hull
+from sphgraph.nodes.control.guide_block import Block, hull
 from sphgraph.nodes.control.guide_grid import GuideGrid, decode, encode, native_kernels
 from sphgraph.nodes.topics import GUIDE_TOPIC
 
@@ -157,9 +157,12 @@ def pack_half(f: torch.Tensor) -> bytes:
 
 def unpack_half(raw: bytes, count: int) -> torch.Tensor:
     """The inverse of :func:`pack_half`: ``count`` float32 values (ValueError if the size
-    differs)."""
+    differs); by the native kernel where it is built (the same values)."""
     if len(raw) != 2 * count:
         raise ValueError(f"a frame holds {len(raw) // 2} values, its box {count}")
+    ext = native_kernels()
+    if ext is not None:
+        return ext.unpack_half(raw, count)
     pairs = np.frombuffer(raw, dtype=np.uint8).reshape(2, count)
     return torch.from_numpy(np.ascontiguousarray(pairs.T).view("<f2").astype(np.float32)
                             .reshape(-1))
@@ -201,42 +204,56 @@ class GuideTrack:
         are kept: an update reads two neighbouring frames, the next one mostly the same)."""
         return self._frame(i)[0]
 
+    def block(self, i: int) -> Block:
+        """Guide frame i's fields over its stored box (zero elsewhere), float32 on the CPU:
+        what an update at a frame's own time reads, with no whole grid made of it."""
+        key = ("block", i)
+        if key not in self._decoded:
+            values, b = self._values(i)
+            size = [b[a + 3] - b[a] for a in range(3)]
+            self._keep(key, Block(values.reshape(4, *size), tuple(b[:3])))
+        return self._decoded[key]
+
     def _frame(self, i: int) -> tuple[torch.Tensor, torch.Tensor]:
-        """(fields, d phi / dt = -div M) of guide frame i, decoded and differentiated once."""
+        """(fields, d phi / dt = -div M) of guide frame i over the whole grid, decoded and
+        differentiated once (the Hermite form between frames needs both)."""
         if i in self._decoded:
             return self._decoded[i]
-        m, shape = self.messages[i], self.grid.shape
+        values, b = self._values(i)
+        shape = self.grid.shape
         ext = native_kernels()
-        try:
-            box = _box(m, shape)
-            b = box or [0, 0, 0, *shape]
+        if ext is not None:     # one native call: the whole grid and d phi / dt (bit for bit)
+            whole = [] if list(b) == [0, 0, 0, *shape] else list(b)
+            entry = ext.frame_from_values(values, list(shape), float(self.grid.cell), whole)
+        else:
             size = [b[a + 3] - b[a] for a in range(3)]
-            count = size[0] * size[1] * size[2]
+            f = torch.zeros(4, *shape)
+            f[:, b[0]:b[3], b[1]:b[4], b[2]:b[5]] = values.reshape(4, *size)
+            entry = (f, -self.divergence(f[1:]))
+        self._keep(i, entry)
+        return entry
+
+    def _values(self, i: int) -> tuple[torch.Tensor, list[int]]:
+        """(values, box): guide frame i's decoded values (phi, then M, over the box, float32)
+        and its box (i0, j0, k0, i1, j1, k1); ValueError naming the frame if malformed."""
+        m, shape = self.messages[i], self.grid.shape
+        try:
+            b = _box(m, shape) or [0, 0, 0, *shape]
+            count = (b[3] - b[0]) * (b[4] - b[1]) * (b[5] - b[2])
             if m["encoding"] == ATTACHED:
                 raw = zstandard.ZstdDecompressor().decompress(
                     self.attachments[m["attachment"]], max_output_size=8 * count)
-                texts = None
-            else:
-                raw, texts = None, (m["phi"], m["momentum"])
-            if ext is not None and raw is not None:
-                # one native call: the values into one buffer and d phi / dt (bit for bit)
-                entry = ext.unpack_frame(raw, list(shape), float(self.grid.cell), box or [])
-            elif ext is not None and all(isinstance(t, str) and t.isascii() for t in texts):
-                entry = ext.decode_frame(*texts, list(shape), float(self.grid.cell),
-                                         box or [])
-            else:
-                block = unpack_half(raw, 4 * count) if raw is not None else \
-                    torch.cat([decode(texts[0], count), decode(texts[1], 3 * count)])
-                f = torch.zeros(4, *shape)
-                f[:, b[0]:b[3], b[1]:b[4], b[2]:b[5]] = block.reshape(4, *size)
-                entry = (f, -self.divergence(f[1:]))
+                return unpack_half(raw, 4 * count), b
+            return torch.cat([decode(m["phi"], count), decode(m["momentum"], 3 * count)]), b
         except (KeyError, TypeError, ValueError, zstandard.ZstdError) as e:
             raise ValueError(f"guide frame {i} (t = {self.times[i]:.6g} s): malformed "
                              f"({e})") from None
+
+    def _keep(self, key, entry) -> None:
+        """Cache a decoded frame, the last few only."""
         if len(self._decoded) >= 4:
             self._decoded.pop(next(iter(self._decoded)))
-        self._decoded[i] = entry
-        return entry
+        self._decoded[key] = entry
 
     def _span(self, t: float) -> tuple[int, float, list[int]]:
         """(k, alpha, the frames the fields at t are made of) as :meth:`at` takes them."""
@@ -250,13 +267,15 @@ class GuideTrack:
             return k, alpha, [k if alpha == 0.0 else k - 1]
         return k, alpha, [k - 1, k]
 
-    def at(self, t: float, device) -> tuple[torch.Tensor, int, float]:
+    def at(self, t: float, device) -> tuple[Block, int, float]:
         """(fields at t, k, alpha) for t_{k-1} < t <= t_k, alpha = (t_k - t) / (t_k - t_{k-1})
         as in blended matching, interpolated as in the module docstring; the first or last
-        frame outside their span."""
+        frame outside their span. The fields come over the cells outside which they are zero
+        (:meth:`box_at`)."""
         k, alpha, frames = self._span(t)
         if len(frames) == 1:
-            return self.frame(frames[0]).to(device), k, alpha
+            b = self.block(frames[0])
+            return Block(b.values.to(device), b.start), k, alpha
         t0, t1 = self.times[k - 1], self.times[k]
         (f0, r0), (f1, r1) = self._frame(k - 1), self._frame(k)
         f0, f1, r0, r1 = f0.to(device), f1.to(device), r0.to(device), r1.to(device)
@@ -266,8 +285,10 @@ class GuideTrack:
         coefficients = [h00, h10, h01, h11, h, alpha, s]
         ext = native_kernels() if f0.device.type == "cpu" else None
         if ext is not None:     # one pass instead of ten tensor operations (bit for bit)
-            return ext.hermite(f0, r0, f1, r1, coefficients), k, alpha
-        return hermite_torch(f0, r0, f1, r1, coefficients), k, alpha
+            f = ext.hermite(f0, r0, f1, r1, coefficients)
+        else:
+            f = hermite_torch(f0, r0, f1, r1, coefficients)
+        return Block.crop(f, *self.box_at(t)), k, alpha
 
     def box_at(self, t: float) -> tuple[tuple[int, ...], tuple[int, ...]]:
         """(start, stop): the cells outside which the fields :meth:`at` gives for t are zero:

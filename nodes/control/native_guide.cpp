@@ -235,14 +235,21 @@ Tensor deposit(Tensor x, Tensor v, std::vector<double> lo, double cell, double w
         id[a * K + k] = std::min(std::max<int64_t>(i, b_lo[a]), b_hi[a]) - b_lo[a];
       }
     }
+    // a cell the cube does not overlap along some axis would add a zero (+-0 to a sum that
+    // starts at +0 and so never is -0: nothing), so it is skipped
     const float vals[4] = {1.0f, V[3 * p], V[3 * p + 1], V[3 * p + 2]};
-    for (int kx = 0; kx < K; ++kx)
-      for (int ky = 0; ky < K; ++ky)
+    for (int kx = 0; kx < K; ++kx) {
+      if (ov[kx] == 0.0f) continue;
+      for (int ky = 0; ky < K; ++ky) {
+        if (ov[K + ky] == 0.0f) continue;
         for (int kz = 0; kz < K; ++kz) {
+          if (ov[2 * K + kz] == 0.0f) continue;
           const int64_t flat = (id[kx] * box[4] + id[K + ky]) * box[5] + id[2 * K + kz];
           const float wt = (ov[kx] * ov[K + ky]) * ov[2 * K + kz];
           for (int ch = 0; ch < 4; ++ch) o[ch * cells + flat] += wt * vals[ch];
         }
+      }
+    }
   }
   }
   });
@@ -423,23 +430,27 @@ Box cells_box(const std::vector<int64_t>& v, const int64_t* n) {
 // holding hr's and outside which lr is zero: a fine cell outside it has a = a_floor and no
 // source, a coarse cell wholly outside it is not visited.
 std::tuple<Tensor, Tensor, std::vector<double>> guide_sources(
-    Tensor lr, Tensor hr, std::vector<int64_t> hr_start, Tensor w, std::vector<int64_t> work,
-    int64_t factor, double rate_x, double a_floor, double phi_floor, double chi_full) {
+    Tensor lr, std::vector<int64_t> lr_start, Tensor hr, std::vector<int64_t> hr_start, Tensor w,
+    std::vector<int64_t> work, int64_t factor, double rate_x, double a_floor, double phi_floor,
+    double chi_full) {
   TORCH_CHECK(lr.dim() == 4 && lr.size(0) == 4 && hr.dim() == 4 && hr.size(0) == 4,
-              "lr, hr: (4, nx, ny, nz)");
-  TORCH_CHECK(w.dim() == 3 && w.sizes() == lr.sizes().slice(1), "w: (nx, ny, nz)");
+              "lr, hr: (4, n0, n1, n2)");
+  TORCH_CHECK(w.dim() == 3, "w: (nx, ny, nz)");
   TORCH_CHECK(lr.scalar_type() == torch::kFloat && hr.scalar_type() == torch::kFloat &&
               w.scalar_type() == torch::kFloat, "float32 fields");
   TORCH_CHECK(factor >= 1, "factor: at least 1");
   lr = lr.contiguous();
   hr = hr.contiguous();
   w = w.contiguous();
-  const int64_t n[3] = {w.size(0), w.size(1), w.size(2)}, cells = w.numel();
-  const Box hb = block_box(hr, hr_start, n), wb = cells_box(work, n);
+  const int64_t n[3] = {w.size(0), w.size(1), w.size(2)};
+  const Box lb = block_box(lr, lr_start, n), hb = block_box(hr, hr_start, n);
+  const Box wb = cells_box(work, n);
   for (int a = 0; a < 3; ++a)
-    TORCH_CHECK(hb.size(a) == 0 || (wb.lo[a] <= hb.lo[a] && hb.hi[a] <= wb.hi[a]),
-                "work: must hold hr's block");
+    TORCH_CHECK((hb.size(a) == 0 || (wb.lo[a] <= hb.lo[a] && hb.hi[a] <= wb.hi[a])) &&
+                (lb.size(a) == 0 || (wb.lo[a] <= lb.lo[a] && lb.hi[a] <= wb.hi[a])),
+                "work: must hold hr's block and lr's");
   const int64_t hcells = hr.size(1) * hr.size(2) * hr.size(3);
+  const int64_t lcells = lr.size(1) * lr.size(2) * lr.size(3);
   int64_t m[3];
   for (int a = 0; a < 3; ++a) m[a] = (n[a] + factor - 1) / factor;
   Tensor a = torch::empty({m[0], m[1], m[2]}, w.options()), rhs = torch::empty_like(a);
@@ -484,7 +495,7 @@ std::tuple<Tensor, Tensor, std::vector<double>> guide_sources(
                 continue;
               }
               const int64_t c = (i * n[1] + j) * n[2] + k;
-              float h[4];
+              float h[4], l[4];
               if (hb.holds(i, j, k)) {
                 const int64_t q = ((i - hb.lo[0]) * hr.size(2) + (j - hb.lo[1])) * hr.size(3)
                                   + (k - hb.lo[2]);
@@ -492,7 +503,14 @@ std::tuple<Tensor, Tensor, std::vector<double>> guide_sources(
               } else {
                 std::copy(none, none + 4, h);
               }
-              const float pl = L[c], ph = h[0], wc = W[c];
+              if (lb.holds(i, j, k)) {
+                const int64_t q = ((i - lb.lo[0]) * lr.size(2) + (j - lb.lo[1])) * lr.size(3)
+                                  + (k - lb.lo[2]);
+                for (int ch = 0; ch < 4; ++ch) l[ch] = L[ch * lcells + q];
+              } else {
+                std::copy(none, none + 4, l);
+              }
+              const float pl = l[0], ph = h[0], wc = W[c];
               sum_a += std::max(0.5f * (ph + pl), fa);
               const float we = wc * (ph - pl);
               sum_r += we * rate;
@@ -503,7 +521,7 @@ std::tuple<Tensor, Tensor, std::vector<double>> guide_sources(
               const float il = inverse_phi(pl, fl), ih = inverse_phi(ph, fl);
               float du2 = 0.0f;
               for (int k3 = 0; k3 < 3; ++k3) {
-                const float du = L[(k3 + 1) * cells + c] * il - h[k3 + 1] * ih;
+                const float du = l[k3 + 1] * il - h[k3 + 1] * ih;
                 du2 += du * du;
               }
               s[2] += wv;
@@ -549,16 +567,16 @@ struct Taps1 {
 // then differentiated by torch.gradient's rule (central inside the grid, one-sided at its
 // faces, 0 along an axis of one cell). lr: (4, nx, ny, nz); hr: (4, n0, n1, n2) from
 // ``hr_start``; w, s: (nx, ny, nz); float32. Returns (4, n0, n1, n2): dv, then S.
-std::tuple<Tensor, double> guide_velocity(Tensor lr, Tensor hr, std::vector<int64_t> hr_start,
-                                          Tensor w, Tensor s, Tensor psi, int64_t factor,
-                                          double cell, double beta, double max_speed,
-                                          double phi_floor, double chi_full) {
+std::tuple<Tensor, double> guide_velocity(Tensor lr, std::vector<int64_t> lr_start, Tensor hr,
+                                          std::vector<int64_t> hr_start, Tensor w, Tensor s,
+                                          Tensor psi, int64_t factor, double cell, double beta,
+                                          double max_speed, double phi_floor,
+                                          double chi_full) {
   TORCH_CHECK(lr.dim() == 4 && lr.size(0) == 4 && hr.dim() == 4 && hr.size(0) == 4,
-              "lr, hr: (4, nx, ny, nz)");
-  TORCH_CHECK(w.dim() == 3 && w.sizes() == lr.sizes().slice(1) && s.sizes() == w.sizes(),
-              "w, s: (nx, ny, nz)");
+              "lr, hr: (4, n0, n1, n2)");
+  TORCH_CHECK(w.dim() == 3 && s.sizes() == w.sizes(), "w, s: (nx, ny, nz)");
   TORCH_CHECK(factor >= 1, "factor: at least 1");
-  const int64_t n[3] = {w.size(0), w.size(1), w.size(2)}, cells = w.numel();
+  const int64_t n[3] = {w.size(0), w.size(1), w.size(2)};
   int64_t m[3];
   for (int a = 0; a < 3; ++a) m[a] = (n[a] + factor - 1) / factor;
   const bool position = psi.numel() > 0;
@@ -569,8 +587,9 @@ std::tuple<Tensor, double> guide_velocity(Tensor lr, Tensor hr, std::vector<int6
   w = w.contiguous();
   s = s.contiguous();
   if (position) psi = psi.contiguous();
-  const Box hb = block_box(hr, hr_start, n);
+  const Box hb = block_box(hr, hr_start, n), lb = block_box(lr, lr_start, n);
   const int64_t b[3] = {hr.size(1), hr.size(2), hr.size(3)}, hcells = b[0] * b[1] * b[2];
+  const int64_t lcells = lr.size(1) * lr.size(2) * lr.size(3);
   Tensor dv = torch::empty_like(hr);
   float* D = dv.data_ptr<float>();
   const float *L = lr.data_ptr<float>(), *H = hr.data_ptr<float>();
@@ -609,26 +628,16 @@ std::tuple<Tensor, double> guide_velocity(Tensor lr, Tensor hr, std::vector<int6
           }
     });
   }
-  // d psi / d axis at fine cell (i, j, k) of the grid, by torch.gradient's rule
-  auto grad = [&](int axis, int64_t i, int64_t j, int64_t k) -> float {
-    const int64_t at[3] = {i, j, k};
+  // d psi / d axis at fine cell (i, j, k) of the grid (at q in the buffer), by
+  // torch.gradient's rule: central inside, one-sided at the grid's faces
+  const int64_t step[3] = {es[1] * es[2], es[2], 1};
+  const float two_cells = 2.0f * fcell;
+  auto grad = [&](int axis, int64_t at, int64_t q) -> float {
     if (n[axis] < 2) return 0.0f;
-    int64_t lo[3] = {i, j, k}, hi[3] = {i, j, k};
-    float span = 2.0f * fcell;
-    if (at[axis] == 0) {
-      hi[axis] += 1;
-      span = fcell;
-    } else if (at[axis] == n[axis] - 1) {
-      lo[axis] -= 1;
-      span = fcell;
-    } else {
-      lo[axis] -= 1;
-      hi[axis] += 1;
-    }
-    auto f = [&](const int64_t* c) {
-      return fine[((c[0] - e.lo[0]) * es[1] + (c[1] - e.lo[1])) * es[2] + (c[2] - e.lo[2])];
-    };
-    return (f(hi) - f(lo)) / span;
+    const int64_t d = step[axis];
+    if (at == 0) return (fine[q + d] - fine[q]) / fcell;
+    if (at == n[axis] - 1) return (fine[q] - fine[q - d]) / fcell;
+    return (fine[q + d] - fine[q - d]) / two_cells;
   };
   std::vector<float> plane_largest(b[0], 0.0f);   // a max per x plane, then over the planes
   at::parallel_for(0, b[0], grain(60 * b[1] * b[2]), [&](int64_t pb, int64_t pe) {
@@ -640,7 +649,10 @@ std::tuple<Tensor, double> guide_velocity(Tensor lr, Tensor hr, std::vector<int6
         const int64_t c = (i * n[1] + j) * n[2] + k, q = (bi * b[1] + bj) * b[2] + bk;
         float g[3] = {0.0f, 0.0f, 0.0f};
         if (position) {
-          for (int a = 0; a < 3; ++a) g[a] = grad(a, i, j, k);
+          const int64_t qe = ((i - e.lo[0]) * es[1] + (j - e.lo[1])) * es[2] + (k - e.lo[2]);
+          g[0] = grad(0, i, qe);
+          g[1] = grad(1, j, qe);
+          g[2] = grad(2, k, qe);
           const float speed = std::sqrt((g[0] * g[0] + g[1] * g[1]) + g[2] * g[2]);
           if (speed > fmax) {
             const float f = fmax / std::max(speed, 1e-30f);
@@ -649,11 +661,17 @@ std::tuple<Tensor, double> guide_velocity(Tensor lr, Tensor hr, std::vector<int6
           largest = std::max(largest, std::sqrt((g[0] * g[0] + g[1] * g[1]) + g[2] * g[2])
                                       * S[c]);
         }
-        const float pl = L[c], ph = H[q];
+        float l[4] = {0.0f, 0.0f, 0.0f, 0.0f};
+        if (lb.holds(i, j, k)) {
+          const int64_t ql = ((i - lb.lo[0]) * lr.size(2) + (j - lb.lo[1])) * lr.size(3)
+                             + (k - lb.lo[2]);
+          for (int ch = 0; ch < 4; ++ch) l[ch] = L[ch * lcells + ql];
+        }
+        const float pl = l[0], ph = H[q];
         const float wchi = W[c] * std::min(std::max(pl * inv_chi, 0.0f), 1.0f);
         const float il = inverse_phi(pl, fl), ih = inverse_phi(ph, fl);
         for (int a = 0; a < 3; ++a) {
-          const float du = L[(a + 1) * cells + c] * il - H[(a + 1) * hcells + q] * ih;
+          const float du = l[a + 1] * il - H[(a + 1) * hcells + q] * ih;
           D[a * hcells + q] = fb * (wchi * du + S[c] * g[a]);
         }
         D[3 * hcells + q] = S[c];
@@ -864,17 +882,17 @@ int64_t frame_cells(const std::vector<int64_t>& shape, const std::vector<int64_t
   return (box[3] - box[0]) * (box[4] - box[1]) * (box[5] - box[2]);
 }
 
-// One guide frame decoded from its phi and momentum texts (float16-le-base64; ``box``
-// (i0, j0, k0, i1, j1, k1), empty for the whole grid: the texts hold only those cells, every
-// other cell is zero, guide_track.active_box): frame_from_block.
-std::tuple<Tensor, Tensor> decode_frame(const std::string& phi, const std::string& momentum,
-                                        std::vector<int64_t> shape, double cell,
-                                        std::vector<int64_t> box) {
-  const int64_t m = frame_cells(shape, box);
-  std::vector<float> block(4 * m);
-  decode_half_into(phi, m, block.data());
-  decode_half_into(momentum, 3 * m, block.data() + m);
-  return frame_from_block(block.data(), shape, cell, box);
+// One guide frame over the whole grid from its decoded values over ``box`` (phi, then M;
+// (i0, j0, k0, i1, j1, k1), empty for the whole grid): frame_from_block.
+std::tuple<Tensor, Tensor> frame_from_values(Tensor values, std::vector<int64_t> shape,
+                                             double cell, std::vector<int64_t> box) {
+  TORCH_CHECK(values.scalar_type() == torch::kFloat && values.device().is_cpu(),
+              "values: float32 on the CPU");
+  values = values.contiguous();
+  if (values.numel() != 4 * frame_cells(shape, box))
+    throw pybind11::value_error("a frame holds " + std::to_string(values.numel()) +
+                                " values, its box " + std::to_string(4 * frame_cells(shape, box)));
+  return frame_from_block(values.data_ptr<float>(), shape, cell, box);
 }
 
 // float16 little-endian values of f (float32, C order), byte-shuffled: every value's low
@@ -896,11 +914,8 @@ pybind11::bytes pack_half(Tensor f) {
   return pybind11::bytes(out);
 }
 
-// One guide frame from its byte-shuffled float16 values (pack_half of phi and M over
-// ``box``, one after the other): frame_from_block.
-std::tuple<Tensor, Tensor> unpack_frame(pybind11::bytes raw, std::vector<int64_t> shape,
-                                        double cell, std::vector<int64_t> box) {
-  const int64_t m = frame_cells(shape, box), count = 4 * m;
+// ``count`` float32 values from their byte-shuffled float16 bytes (the inverse of pack_half)
+void unpack_half_into(const pybind11::bytes& raw, int64_t count, float* block) {
   char* data = nullptr;
   Py_ssize_t size = 0;
   if (PyBytes_AsStringAndSize(raw.ptr(), &data, &size) != 0) throw pybind11::error_already_set();
@@ -908,14 +923,19 @@ std::tuple<Tensor, Tensor> unpack_frame(pybind11::bytes raw, std::vector<int64_t
     throw pybind11::value_error("a frame holds " + std::to_string(size / 2) +
                                 " values, its box " + std::to_string(count));
   const unsigned char* u = reinterpret_cast<const unsigned char*>(data);
-  std::vector<float> block(count);
   at::parallel_for(0, count, 8192, [&](int64_t b, int64_t e) {
     for (int64_t i = b; i < e; ++i)
       block[i] = static_cast<float>(
           at::Half(static_cast<uint16_t>(u[i] | (u[count + i] << 8)), at::Half::from_bits()));
   });
-  return frame_from_block(block.data(), shape, cell, box);
 }
+
+Tensor unpack_half(pybind11::bytes raw, int64_t count) {
+  Tensor out = torch::empty({count}, torch::kFloat);
+  unpack_half_into(raw, count, out.data_ptr<float>());
+  return out;
+}
+
 
 void decode_half_into(const std::string& text, int64_t count, float* o) {
   static const auto table = [] {
@@ -972,9 +992,9 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("guide_sources", &guide_sources);
   m.def("guide_velocity", &guide_velocity);
   m.def("decode_half", &decode_half);
-  m.def("decode_frame", &decode_frame);
+  m.def("frame_from_values", &frame_from_values);
   m.def("pack_half", &pack_half);
-  m.def("unpack_frame", &unpack_frame);
+  m.def("unpack_half", &unpack_half);
   m.def("encode_half", &encode_half);
   m.def("region_weights", &region_weights);
   m.def("hermite", &hermite);
