@@ -10,6 +10,7 @@ import torch
 import zstandard
 
 from sphgraph.nodes.control import guide_track
+from sphgraph.nodes.control.guide_block import Block
 from sphgraph.nodes.control.guide_grid import GuideGrid
 from sphgraph.nodes.control.guide_track import (ATTACHED, ATTACHMENT_MEDIA_TYPE, GUIDE_SCHEMA,
                                                 guide_message, guide_record, pack_half,
@@ -57,7 +58,7 @@ def test_an_attached_frame_decodes_to_the_float16_fields_bit_for_bit(native_on, 
     if not native_on:
         monkeypatch.setenv("SPHGRAPH_NATIVE", "0")
     f = fields(1)
-    m, data = guide_record(0.01, 3, 0.045, GRID, f, "/guide/0")
+    m, data = guide_record(0.01, 3, 0.045, GRID, Block(f), "/guide/0")
     assert m["encoding"] == ATTACHED and m["attachment"] == "/guide/0" and "phi" not in m
     assert m["box"] == [[3, 0, 5], [17, 6, 12]]
     got_f, got_r = track_from_guide_messages([(0.01, m)], {"/guide/0": data})._frame(0)
@@ -72,7 +73,7 @@ def test_an_attached_frame_decodes_to_the_float16_fields_bit_for_bit(native_on, 
 
 
 def test_the_message_is_valid_against_its_registered_schema():
-    m, _ = guide_record(0.0, 0, 0.045, GRID, fields(2), "/guide/0")
+    m, _ = guide_record(0.0, 0, 0.045, GRID, Block(fields(2)), "/guide/0")
     jsonschema.validate(m, GUIDE_SCHEMA)
     jsonschema.validate(guide_message(0.0, 0, 0.045, GRID, fields(2)), GUIDE_SCHEMA)
     with pytest.raises(jsonschema.ValidationError):
@@ -80,7 +81,7 @@ def test_the_message_is_valid_against_its_registered_schema():
 
 
 def test_a_missing_or_corrupt_attachment_is_a_clear_error():
-    m, data = guide_record(0.0, 0, 0.045, GRID, fields(3), "/guide/0")
+    m, data = guide_record(0.0, 0, 0.045, GRID, Block(fields(3)), "/guide/0")
     with pytest.raises(ValueError, match="guide frame 0: its values, attachment '/guide/0', "
                                          "are not in the file"):
         track_from_guide_messages([(0.0, m)], {})
@@ -97,7 +98,7 @@ def write_frames(out_dir, count):
         ch = out.channel("/guide", guide_track.GUIDE_SCHEMA_NAME, GUIDE_SCHEMA)
         for k, f in enumerate(frames):
             name = f"/guide/{k}"
-            m, data = guide_record(0.01 * k, k, 0.045, GRID, f, name)
+            m, data = guide_record(0.01 * k, k, 0.045, GRID, Block(f), name)
             out.attachment(name, data, 0.01 * k, ATTACHMENT_MEDIA_TYPE)
             ch.write(0.01 * k, m)
             out.attachment(f"other/{k}", b"unrelated", 0.01 * k, "text/plain")
@@ -147,3 +148,14 @@ def test_a_flipped_byte_in_an_attachment_is_noticed(tmp_path):
     assert any("attachment '/guide/1': CRC mismatch" in why for _, why in rec.report.bad_chunks)
     with pytest.raises(ValueError, match="guide frame 1: its values"):
         read(path)
+
+
+def test_a_blocks_record_is_the_whole_grids():
+    """The recorder writes the HR fields' block (the cells the particles reach): its message
+    and values are those of the same fields over the whole grid."""
+    f = fields(4)
+    inner = Block.crop(f, (2, 0, 3), (19, 8, 13))
+    assert guide_record(0.0, 0, 0.045, GRID, inner, "/guide/0") == \
+        guide_record(0.0, 0, 0.045, GRID, Block(f), "/guide/0")
+    empty = guide_record(0.0, 0, 0.045, GRID, Block(torch.zeros(4, 2, 2, 2), (5, 5, 5)), "g")
+    assert empty[0]["box"] == [[0, 0, 0], [0, 0, 0]]

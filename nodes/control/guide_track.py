@@ -121,12 +121,16 @@ def active_box(fields: torch.Tensor) -> tuple[list[int], list[int]]:
     return lo, hi
 
 
-def guide_record(time: float, step: int, spacing: float, grid: GuideGrid, fields: torch.Tensor,
+def guide_record(time: float, step: int, spacing: float, grid: GuideGrid, fields: Block,
                  name: str) -> tuple[dict, bytes]:
-    """(message, attachment data) of fields (4, nx, ny, nz): phi, then M, over their
-    :func:`active_box`, the values in the attachment ``name`` (module docstring)."""
-    lo, hi = active_box(fields)
-    block = fields[:, lo[0]:hi[0], lo[1]:hi[1], lo[2]:hi[2]].float()
+    """(message, attachment data) of fields (a :class:`Block`, zero outside it; phi, then M)
+    over their :func:`active_box`, the values in the attachment ``name`` (module
+    docstring)."""
+    lo, hi = active_box(fields.values)          # in the block's own cells
+    block = fields.values[:, lo[0]:hi[0], lo[1]:hi[1], lo[2]:hi[2]].float()
+    if hi != [0, 0, 0]:                          # the grid's cells
+        lo = [a + s for a, s in zip(lo, fields.start)]
+        hi = [b + s for b, s in zip(hi, fields.start)]
     message = {"time": time, "step": step, "spacing": spacing, "grid": grid.describe(),
                "encoding": ATTACHED, "box": [lo, hi], "attachment": name}
     return message, zstandard.ZstdCompressor(level=ZSTD_LEVEL).compress(pack_half(block))

@@ -132,7 +132,7 @@ class KeyframeRecorder(Node):
                 raise NodeError(self.id, f"the guide grid would have {self.grid.cells} cells; "
                                 "use a larger guide_cell", "guide_cell")
         with grid_threads(p.x.device):
-            f = self.grid.fields(p.x, p.v, p.cell_side)
+            f = self.grid.fields_block(p.x, p.v, p.cell_side)
         name = f"{GUIDE_TOPIC}/{self.guided}"
         message, values = guide_record(p.time, p.step, p.spacing, self.grid, f, name)
         # the values first: a file cut after the message holds them whole
