@@ -39,6 +39,9 @@ def tune_allocator() -> bool:
     except (OSError, AttributeError):
         return False     # not glibc: nothing to tune
     mallopt.argtypes, mallopt.restype = [ctypes.c_int, ctypes.c_int], ctypes.c_int
+    # the trim threshold only after the mmap threshold was taken: set alone, it turns glibc's
+    # dynamic mmap threshold off and every block above 128 KiB is mapped afresh (measured:
+    # 1.25 million page faults and 5.6 s for the obstacle's HR run instead of 4.6 s)
     _tuned = bool(mallopt(M_MMAP_THRESHOLD, THRESHOLD)) and bool(
         mallopt(M_TRIM_THRESHOLD, THRESHOLD))
     return _tuned

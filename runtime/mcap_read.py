@@ -492,14 +492,17 @@ def _keep_attachment(body: bytes, start: int, attachments: tuple[str, dict[str, 
     """Put an attachment record's data under its name when the name has the prefix and the
     record's CRC (of everything before it; 0: none written) matches."""
     prefix, kept = attachments
-    rec = Attachment.read(ReadDataStream(BytesIO(body)))
-    if not rec.name.startswith(prefix):
-        return
     crc = int.from_bytes(body[-4:], "little")
-    if crc and zlib.crc32(memoryview(body)[:-4]) != crc:
-        report.bad_chunks.append((start, f"attachment {rec.name!r}: CRC mismatch"))
+    if len(body) < 4 or (crc and zlib.crc32(memoryview(body)[:-4]) != crc):
+        report.bad_chunks.append((start, "attachment record: CRC mismatch"))
+        return                       # its length framed it: the scan goes on after it
+    try:
+        rec = Attachment.read(ReadDataStream(BytesIO(body)))
+    except _PARSE_ERRORS as exc:
+        report.bad_chunks.append((start, f"attachment record: {_describe(exc)}"))
         return
-    kept[rec.name] = rec.data
+    if rec.name.startswith(prefix):
+        kept[rec.name] = rec.data
 
 
 def _opcode_name(opcode: int) -> str:

@@ -145,9 +145,38 @@ def test_a_flipped_byte_in_an_attachment_is_noticed(tmp_path):
     rec = recover_messages(path, ["/guide"], attachments="/guide/")
     list(rec)
     assert "/guide/1" not in rec.attachments and "/guide/0" in rec.attachments
-    assert any("attachment '/guide/1': CRC mismatch" in why for _, why in rec.report.bad_chunks)
+    assert any("attachment record: CRC mismatch" in why for _, why in rec.report.bad_chunks)
     with pytest.raises(ValueError, match="guide frame 1: its values"):
         read(path)
+
+
+def test_a_flipped_byte_in_an_attachments_header_skips_that_record_only(tmp_path):
+    """The record's length frames it: a damaged name or length field loses that attachment,
+    not the records after it (the later frames' messages and attachments)."""
+    _, path = write_frames(tmp_path / "r", 3)
+    raw = bytearray(path.read_bytes())
+    at = raw.find(b"/guide/1")
+    raw[at + 2] ^= 0xFF                          # inside the name
+    raw[at - 4] ^= 0x01                          # the name's length prefix
+    path.write_bytes(bytes(raw))
+    rec = recover_messages(path, ["/guide"], attachments="/guide/")
+    assert len(list(rec)) == 3
+    assert sorted(rec.attachments) == ["/guide/0", "/guide/2"]
+
+
+def test_malformed_frames_are_value_errors():
+    """A box empty along one axis holds no cells; an attachment name that is not a string
+    and values of the wrong type are one-line errors, not tracebacks."""
+    m, data = guide_record(0.0, 0, 0.045, GRID, Block(fields(5)), "/guide/0")
+    thin = {**m, "box": [[5, 0, 0], [5, 9, 13]]}
+    empty = track_from_guide_messages([(0.0, thin)], {"/guide/0": guide_record(
+        0.0, 0, 0.045, GRID, Block(torch.zeros(4, *SHAPE)), "/guide/0")[1]}).block(0)
+    assert empty.values.numel() == 0
+    with pytest.raises(ValueError, match="guide frame 0: its values, attachment \\['x'\\]"):
+        track_from_guide_messages([(0.0, {**m, "attachment": ["x"]})], {"/guide/0": data})
+    old = guide_message(0.0, 0, 0.045, GRID, fields(5))
+    with pytest.raises(ValueError, match="guide frame 0 .*malformed"):
+        track_from_guide_messages([(0.0, {**old, "phi": 5})])._frame(0)
 
 
 def test_a_blocks_record_is_the_whole_grids():

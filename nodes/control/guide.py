@@ -134,7 +134,10 @@ class Guide(KeyframeController):
         # the rate that removes exactly 1 - exp(-elapsed g / tau_x) of the error in one interval
         rate_x = 0.0 if q.position_time is None else \
             -math.expm1(-g * elapsed / q.position_time) / elapsed
-        lr, k, alpha = self.guide.at(t, p.x.device)
+        try:
+            lr, k, alpha = self.guide.at(t, p.x.device)     # frames are decoded when needed
+        except ValueError as e:
+            raise NodeError(self.id, f"{q.keyframes}: {e}", "keyframes") from None
         hr = grid.fields_block(p.x, p.v, p.cell_side)
         region = self._region(t, p.x.device)
         length = q.reach or 10.0 * grid.sigma

@@ -7,7 +7,7 @@ One message (schema ``sphgraph.control.Guide``, JSON, registered in the file) pe
      "grid": {"lo": [x, y, z], "cell": c, "shape": [nx, ny, nz], "sigma": sigma,
               "walls": [[lo], [hi]] or null},
      "encoding": "float16-le-shuffled-zstd-attachment", "box": [[i0, j0, k0], [i1, j1, k1]],
-     "attachment": "/guide/<n>"}
+     "attachment": "/guide/<recorder id>/<n>"}
 
 The values, phi then the three components of M (Mx, then My, then Mz), each over ``box`` in C
 order over (x, y, z) (definitions in :mod:`nodes.control.guide_grid`), are float16
@@ -98,7 +98,7 @@ GUIDE_SCHEMA = {
                                "other cell is zero (absent: the whole grid)"},
         "phi": {"type": "string", "description": "volume fraction of fluid per cell, smoothed"},
         "momentum": {"type": "string", "description": "momentum per volume [m/s]: the x, y "
-                     "and z components, each a whole grid, one after the other"},
+                     "and z components, each over the box, one after the other"},
     },
     "required": ["time", "step", "spacing", "grid", "encoding"],
     "anyOf": [{"required": ["attachment"]}, {"required": ["phi", "momentum"]}],
@@ -133,7 +133,8 @@ def guide_record(time: float, step: int, spacing: float, grid: GuideGrid, fields
         hi = [b + s for b, s in zip(hi, fields.start)]
     message = {"time": time, "step": step, "spacing": spacing, "grid": grid.describe(),
                "encoding": ATTACHED, "box": [lo, hi], "attachment": name}
-    return message, zstandard.ZstdCompressor(level=ZSTD_LEVEL).compress(pack_half(block))
+    compressor = zstandard.ZstdCompressor(level=ZSTD_LEVEL, write_checksum=True)
+    return message, compressor.compress(pack_half(block))
 
 
 def guide_message(time: float, step: int, spacing: float, grid: GuideGrid,
@@ -244,12 +245,15 @@ class GuideTrack:
         try:
             b = _box(m, shape) or [0, 0, 0, *shape]
             count = (b[3] - b[0]) * (b[4] - b[1]) * (b[5] - b[2])
+            if count == 0:
+                b = [0, 0, 0, 0, 0, 0]           # empty along some axis: no cells at all
             if m["encoding"] == ATTACHED:
                 raw = zstandard.ZstdDecompressor().decompress(
-                    self.attachments[m["attachment"]], max_output_size=8 * count)
+                    self.attachments[m["attachment"]], max_output_size=8 * count,
+                    allow_extra_data=False)
                 return unpack_half(raw, 4 * count), b
             return torch.cat([decode(m["phi"], count), decode(m["momentum"], 3 * count)]), b
-        except (KeyError, TypeError, ValueError, zstandard.ZstdError) as e:
+        except (KeyError, TypeError, ValueError, AttributeError, zstandard.ZstdError) as e:
             raise ValueError(f"guide frame {i} (t = {self.times[i]:.6g} s): malformed "
                              f"({e})") from None
 
@@ -352,9 +356,10 @@ def track_from_guide_messages(messages: list[tuple[float, dict]],
             raise ValueError(f"guide frame {n}: its grid differs from the first frame's")
         if m.get("encoding") not in (ATTACHED, ENCODING):
             raise ValueError(f"guide frame {n}: unknown encoding {m.get('encoding')!r}")
-        if m["encoding"] == ATTACHED and m.get("attachment") not in attachments:
-            raise ValueError(f"guide frame {n}: its values, attachment "
-                             f"{m.get('attachment')!r}, are not in the file")
+        name = m.get("attachment")
+        if m["encoding"] == ATTACHED and not (isinstance(name, str) and name in attachments):
+            raise ValueError(f"guide frame {n}: its values, attachment {name!r}, are not in "
+                             "the file (or were damaged)")
         try:
             times.append(float(m["time"]))
         except (KeyError, TypeError, ValueError) as e:

@@ -2,18 +2,20 @@
 // nodes/control/guide_grid.py): the screened Poisson solve by Jacobi-preconditioned
 // conjugate gradients, the whole loop in one call, the particles' deposit on the grid, the
 // fields' separable Gaussian smoothing and their trilinear sampling at the particles, the
-// correction's per-cell terms before and after the solve, and the /guide record's decoding.
-// The smoothing, sampling, interpolation and velocity kernels split their cells or particles
-// over torch's threads (each output from its own inputs: the same result at any thread
-// count); the solve, the deposit and the sums run on one thread, in a fixed order.
+// correction's per-cell terms before and after the solve (over blocks: the cells where each
+// run's fluid is), and the /guide record's packing and decoding.
+// Every kernel splits its cells, planes, fixed blocks of cells or particles over torch's
+// threads so that each output comes from its own inputs: the deposit its particles in two
+// fixed halves, the sums per plane or per fixed block added in order afterwards. The result
+// is the same at any thread count.
 //
 // The torch path runs each CG iteration as about 25 small tensor operations and three host
-// reads on a grid of some 30 000 cells; here one iteration is a few branch-free passes.
-// The arithmetic follows the torch body: float32 fields, float64 dot products (of float32
+// reads on a grid of some 30 000 cells; here one iteration is three fused passes. The
+// arithmetic follows the torch body: float32 fields, float64 dot products (of float32
 // products), the same operator -div(a grad psi) + (a / L^2) psi with face mobilities the mean
 // of the two cells' a and Neumann faces at the grid's edge, the same stopping rule
-// (|r| / |b| <= tolerance, checked after each update). Sums run in cell order, so the result
-// is deterministic; it differs from the torch path's by float32 rounding only
+// (|r| / |b| <= tolerance, checked after each update). The sums' order is fixed, so the
+// result is deterministic; it differs from the torch path's by float32 rounding only
 // (tests/test_native_guide.py).
 #include <ATen/Parallel.h>
 #include <torch/extension.h>
@@ -424,10 +426,10 @@ Box cells_box(const std::vector<int64_t>& v, const int64_t* n) {
 // cells (a last, partial one over the fine cells it holds: avg_pool3d with ceil_mode; factor 1
 // is the fine grid itself), and the sums of the update's log over the fine cells: sum |W e|,
 // sum W phi_LR, sum W chi phi_HR and sum W chi phi_HR |u_LR - u_HR| (float64; per coarse x
-// plane, then over the planes in order: the same at any thread count). lr: (4, nx, ny, nz);
-// hr: (4, n0, n1, n2), the HR fields over the cells from ``hr_start`` (zero elsewhere); w:
-// the region's weights (nx, ny, nz); all float32. ``work`` (i0, j0, k0, i1, j1, k1): a box
-// holding hr's and outside which lr is zero: a fine cell outside it has a = a_floor and no
+// plane, then over the planes in order: the same at any thread count). lr, hr: (4, ...)
+// blocks, the preview's and the HR fields over the cells from ``lr_start``, ``hr_start``
+// (zero elsewhere); w: the region's weights (nx, ny, nz); all float32. ``work`` (i0, j0, k0,
+// i1, j1, k1): a box holding both blocks: a fine cell outside it has a = a_floor and no
 // source, a coarse cell wholly outside it is not visited.
 std::tuple<Tensor, Tensor, std::vector<double>> guide_sources(
     Tensor lr, std::vector<int64_t> lr_start, Tensor hr, std::vector<int64_t> hr_start, Tensor w,
@@ -445,12 +447,12 @@ std::tuple<Tensor, Tensor, std::vector<double>> guide_sources(
   const int64_t n[3] = {w.size(0), w.size(1), w.size(2)};
   const Box lb = block_box(lr, lr_start, n), hb = block_box(hr, hr_start, n);
   const Box wb = cells_box(work, n);
-  for (int a = 0; a < 3; ++a)
-    TORCH_CHECK((hb.size(a) == 0 || (wb.lo[a] <= hb.lo[a] && hb.hi[a] <= wb.hi[a])) &&
-                (lb.size(a) == 0 || (wb.lo[a] <= lb.lo[a] && lb.hi[a] <= wb.hi[a])),
-                "work: must hold hr's block and lr's");
   const int64_t hcells = hr.size(1) * hr.size(2) * hr.size(3);
   const int64_t lcells = lr.size(1) * lr.size(2) * lr.size(3);
+  for (int a = 0; a < 3; ++a)       // (a block of no cells holds nothing: anywhere will do)
+    TORCH_CHECK((hcells == 0 || (wb.lo[a] <= hb.lo[a] && hb.hi[a] <= wb.hi[a])) &&
+                (lcells == 0 || (wb.lo[a] <= lb.lo[a] && lb.hi[a] <= wb.hi[a])),
+                "work: must hold hr's block and lr's");
   int64_t m[3];
   for (int a = 0; a < 3; ++a) m[a] = (n[a] + factor - 1) / factor;
   Tensor a = torch::empty({m[0], m[1], m[2]}, w.options()), rhs = torch::empty_like(a);
@@ -565,8 +567,9 @@ struct Taps1 {
 // lives on the solve's grid (``factor`` times the cell; guide_sources): interpolated
 // trilinearly to the fine cells (F.interpolate's rule) over the block and a cell around it,
 // then differentiated by torch.gradient's rule (central inside the grid, one-sided at its
-// faces, 0 along an axis of one cell). lr: (4, nx, ny, nz); hr: (4, n0, n1, n2) from
-// ``hr_start``; w, s: (nx, ny, nz); float32. Returns (4, n0, n1, n2): dv, then S.
+// faces, 0 along an axis of one cell). lr, hr: (4, ...) blocks from ``lr_start``,
+// ``hr_start`` (zero elsewhere); w, s: (nx, ny, nz); float32. Returns hr's block
+// (4, n0, n1, n2): dv, then S.
 std::tuple<Tensor, double> guide_velocity(Tensor lr, std::vector<int64_t> lr_start, Tensor hr,
                                           std::vector<int64_t> hr_start, Tensor w, Tensor s,
                                           Tensor psi, int64_t factor, double cell, double beta,

@@ -133,7 +133,7 @@ class KeyframeRecorder(Node):
                                 "use a larger guide_cell", "guide_cell")
         with grid_threads(p.x.device):
             f = self.grid.fields_block(p.x, p.v, p.cell_side)
-        name = f"{GUIDE_TOPIC}/{self.guided}"
+        name = f"{GUIDE_TOPIC}/{self.id}/{self.guided}"     # unique per recorder and frame
         message, values = guide_record(p.time, p.step, p.spacing, self.grid, f, name)
         # the values first: a file cut after the message holds them whole
         self.output.attachment(name, values, p.time, ATTACHMENT_MEDIA_TYPE)
