@@ -63,10 +63,12 @@ class RunContext(Protocol):
         """:meth:`read_topic` for several topics in one pass over the file: their messages by
         topic (an empty list for a topic the file lacks) and the damage note."""
 
-    def read_log(self, path: str, topics: Sequence[str], attachments: str
+    def read_log(self, path: str, topics: Sequence[str], attachments: str | None,
+                 first_only: Sequence[str] = ()
                  ) -> tuple[dict[str, list[tuple[float, Any]]], dict[str, bytes], str | None]:
         """:meth:`read_topics` and, in the same pass, the data of every whole attachment whose
-        name starts with ``attachments``, by name."""
+        name starts with ``attachments`` (None: none), by name. The messages of the topics in
+        ``first_only`` after their first are not decoded: None, with their log times."""
 
     def reserve(self, node_id: str, kind: str, count: int, param: str, spacing: float) -> None:
         """Called before a node creates ``count`` particles (``kind`` "fluid") or wall samples

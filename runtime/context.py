@@ -55,12 +55,12 @@ class Context:
         messages, _, damage = self.read_log(path, topics, None)
         return messages, damage
 
-    def read_log(self, path: str, topics, attachments: str | None):
+    def read_log(self, path: str, topics, attachments: str | None, first_only=()):
         """See ``nodes.io.RunContext.read_log``."""
         from sphgraph.runtime.mcap_read import recover_messages
         from sphgraph.runtime.outdir import lock_holder
         topics = list(topics)
-        rec = recover_messages(path, topics, attachments=attachments)
+        rec = recover_messages(path, topics, attachments=attachments, first_only=first_only)
         messages: dict[str, list] = {t: [] for t in topics}
         collecting = gc.isenabled()
         gc.disable()    # decoded JSON holds no cycles: no collections while the log is read

@@ -340,8 +340,11 @@ class RecoveredMessages:
     ``raw()`` yields ``(schema, channel, message)`` mcap records instead."""
 
     def __init__(self, path: str | Path, topics: str | Iterable[str] | None = None,
-                 attachments: str | None = None):
+                 attachments: str | None = None, first_only: Iterable[str] = ()):
         self.path = Path(path)
+        # topics whose messages after their first are yielded undecoded, as None (a reader
+        # that needs only their first message and their times skips their JSON)
+        self._first_only = set(first_only)
         self._topics = _topic_filter(topics)
         _check_mcap_file(self.path)
         self.report = RecoveryReport(path=str(self.path), file_size=self.path.stat().st_size)
@@ -361,10 +364,15 @@ class RecoveredMessages:
             if wanted is None or channel.topic in wanted:
                 yield schema, channel, message
 
-    def __iter__(self) -> Iterator[tuple[str, float, dict[str, Any]]]:
+    def __iter__(self) -> Iterator[tuple[str, float, dict[str, Any] | None]]:
+        seen: set[str] = set()
         for _schema, channel, message in self.raw():
+            if channel.topic in self._first_only and channel.topic in seen:
+                yield channel.topic, message.log_time / 1e9, None
+                continue
             decoded = decode_json(channel, message)
             if decoded is not None:
+                seen.add(channel.topic)
                 yield channel.topic, message.log_time / 1e9, decoded
 
 
@@ -379,7 +387,8 @@ def decode_json(channel: Any, message: Any) -> Any:
 
 
 def recover_messages(path: str | Path, topics: str | Iterable[str] | None = None,
-                     attachments: str | None = None) -> RecoveredMessages:
+                     attachments: str | None = None,
+                     first_only: Iterable[str] = ()) -> RecoveredMessages:
     """Read the messages of a finished, truncated or corrupt file up to its last complete chunk.
 
         rec = recover_messages("runs/db/run.mcap", "/keyframes")
@@ -389,10 +398,11 @@ def recover_messages(path: str | Path, topics: str | Iterable[str] | None = None
             print(rec.report.describe())   # "... recovered 12 messages ...: /keyframes 12 (to t = 0.4 s)"
 
     With ``attachments`` (a name prefix) the whole attachments of that prefix are kept too, in
-    ``rec.attachments`` (name -> data).
+    ``rec.attachments`` (name -> data). The messages of the topics in ``first_only`` after
+    their first come undecoded, as None (with their log times).
 
     Raises :class:`McapReadError` only when the file is missing or is not MCAP at all."""
-    return RecoveredMessages(path, topics, attachments)
+    return RecoveredMessages(path, topics, attachments, first_only)
 
 
 _HEADER = struct.Struct("<BQ")

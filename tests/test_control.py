@@ -555,3 +555,28 @@ def test_gain_scales_every_point_weight_and_zero_turns_control_off(tmp_path):
     assert first[0.5]["d1_error_before"] == pytest.approx(0.5 * first[1.0]["d1_error_before"],
                                                           rel=1e-9)
     assert first[0.5]["active"] == first[1.0]["active"] >= 1
+
+
+def test_the_points_alone_are_the_whole_tracks_points_and_times(tmp_path):
+    """What guided matching reads of the keyframes: the first keyframe decoded, the later
+    ones' times from the log (within a nanosecond of their own), no samples; the points of
+    every keyframe the first's (static points), equal to the whole track's."""
+    from sphgraph.nodes.control.keyframes import AdvectedPoints, points_track
+    from sphgraph.runtime.context import Context
+    from sphgraph.runtime.mcap_output import NullOutput
+    path, _ = small_preview(tmp_path, IMPACT, until=0.02)
+    ctx = Context(device=torch.device("cpu"), seed=0, output=NullOutput(), end_time=1.0)
+    lean, _, damage = ctx.read_log(str(path), ["/keyframes"], None, ["/keyframes"])
+    whole, _ = ctx.read_topics(str(path), ["/keyframes"])
+    msgs = lean["/keyframes"]
+    assert damage is None and len(msgs) > 3 and all(m is None for _, m in msgs[1:])
+    assert msgs[0][1] == whole["/keyframes"][0][1]
+    got, want = points_track(msgs), track_from_messages(whole["/keyframes"])
+    assert torch.allclose(got.times, want.times, rtol=0, atol=1e-9) and got.times[0] == 0.0
+    assert torch.equal(got.x, want.x) and torch.equal(got.radius, want.radius)
+    assert torch.equal(got.weight, want.weight) and got.k == want.k and not got.advect
+    assert got.d1 is None and got.sparse is None and got.centroid is None
+    with pytest.raises(AdvectedPoints):
+        points_track([(0.0, {**msgs[0][1], "advect": True})])
+    with pytest.raises(ValueError, match="no keyframes"):
+        points_track([])

@@ -20,7 +20,8 @@ from typing import Literal
 from pydantic import Field
 
 from sphgraph.graph import Node, NodeParams, Port
-from sphgraph.nodes.control.keyframes import KeyframeTrack, track_from_messages
+from sphgraph.nodes.control.keyframes import (AdvectedPoints, KeyframeTrack, points_track,
+                                              track_from_messages)
 from sphgraph.nodes.topics import KEYFRAME_TOPIC
 from sphgraph.nodes.control.points import MATCH_POINTS, MatchPoints
 from sphgraph.nodes.errors import NodeError
@@ -45,22 +46,25 @@ class KeyframeController(Node):
     outputs = {"particles": Port(PARTICLES, "with corrected velocities")}
     Params = KeyframeParams
 
-    def read_topics(self, ctx, wanted, attachments: str | None = None):
+    def read_topics(self, ctx, wanted, attachments: str | None = None, first_only=()):
         """For each ``(topic, parse, what)`` of ``wanted``: ``parse`` of the decoded messages of
         ``topic`` in the keyframe file and the release time after which control stops
         (coverage, damage: module docstring); a NodeError naming ``keyframes`` when the file
         cannot be read. The file is read once (the preview's log holds its particles too).
         With ``attachments`` (a name prefix) every ``parse`` also gets the file's attachments
-        of that prefix, by name."""
+        of that prefix, by name; the topics in ``first_only`` come with their messages after
+        the first undecoded (``RunContext.read_log``)."""
         path = Path(self.params.keyframes)
         topics = [w[0] for w in wanted]
         try:
-            if attachments is None:
+            if attachments is None and not first_only:
                 messages, damage = ctx.read_topics(str(path), topics)
                 tracks = [parse(messages[topic]) for topic, parse, _ in wanted]
             else:
-                messages, attached, damage = ctx.read_log(str(path), topics, attachments)
-                tracks = [parse(messages[topic], attached) for topic, parse, _ in wanted]
+                messages, attached, damage = ctx.read_log(str(path), topics, attachments,
+                                                          first_only)
+                tracks = [parse(messages[topic]) if attachments is None else
+                          parse(messages[topic], attached) for topic, parse, _ in wanted]
         except ValueError as e:  # the reader's errors name the file already
             text = str(e) if str(e).startswith(str(path)) else f"{path}: {e}"
             raise NodeError(self.id, text, "keyframes") from None
@@ -90,15 +94,22 @@ class KeyframeController(Node):
             return track, end
         return track, math.inf
 
-    def read_keyframes(self, ctx, also=(), attachments: str | None = None) -> list:
+    def read_keyframes(self, ctx, also=(), attachments: str | None = None,
+                       points_only: bool = False) -> list:
         """Read the keyframes (``self.track``, ``self.release_after``) and, in the same pass
         over the file, the ``(topic, parse, what)`` of ``also``: their (track, release); with
-        ``attachments``, each of those ``parse`` gets the attachments too (:meth:`read_topics`)."""
+        ``attachments``, each of those ``parse`` gets the attachments too (:meth:`read_topics`).
+        ``points_only``: the keyframes' points and times alone (:func:`points_track`; read
+        whole when the points move)."""
         self.track: KeyframeTrack
-        keyframes = track_from_messages if attachments is None else \
-            (lambda messages, _: track_from_messages(messages))
-        (self.track, self.release_after), *others = self.read_topics(
-            ctx, [(KEYFRAME_TOPIC, keyframes, "keyframes"), *also], attachments)
+        make = points_track if points_only else track_from_messages
+        keyframes = make if attachments is None else (lambda messages, _: make(messages))
+        try:
+            (self.track, self.release_after), *others = self.read_topics(
+                ctx, [(KEYFRAME_TOPIC, keyframes, "keyframes"), *also], attachments,
+                (KEYFRAME_TOPIC,) if points_only else ())
+        except AdvectedPoints:
+            return self.read_keyframes(ctx, also, attachments)
         self._checked = False
         return others
 

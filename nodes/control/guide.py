@@ -90,7 +90,7 @@ class Guide(KeyframeController):
         self.guide: GuideTrack
         [(self.guide, release)] = self.read_keyframes(
             ctx, also=[(GUIDE_TOPIC, track_from_guide_messages, "guide frames")],
-            attachments=GUIDE_TOPIC + "/")
+            attachments=GUIDE_TOPIC + "/", points_only=True)
         self.release_after = min(self.release_after, release)
         self.channel = ctx.output.channel("/control/residuals", GUIDE_RESIDUALS,
                                           scalar_series_schema(GUIDE_RESIDUALS, GUIDE_FIELDS))

@@ -13,7 +13,7 @@ from __future__ import annotations
 import bisect
 import functools
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import torch
 
@@ -61,13 +61,14 @@ def keyframe_message(time: float, step: int, points: MatchPoints, s: Samples) ->
 
 @dataclass(frozen=True)
 class KeyframeTrack:
-    """Every keyframe of a preview: times (T,), x/d1/d2 (T, K, 3) float64, sparse (T, K)."""
+    """Every keyframe of a preview: times (T,), x/d1/d2 (T, K, 3) float64, sparse (T, K);
+    d1, d2 and sparse None in a track of the points alone (:func:`points_track`)."""
 
     times: torch.Tensor
     x: torch.Tensor
-    d1: torch.Tensor
-    d2: torch.Tensor
-    sparse: torch.Tensor
+    d1: torch.Tensor | None
+    d2: torch.Tensor | None
+    sparse: torch.Tensor | None
     radius: torch.Tensor     # (K,) float32
     weight: torch.Tensor     # (K,) float32
     sigma_factor: float
@@ -148,3 +149,28 @@ def track_from_messages(messages: list[tuple[float, dict]]) -> KeyframeTrack:
                          sigma_factor=float(first.get("sigma_factor", 0.5)),
                          advect=bool(first.get("advect", False)),
                          centroid=(vec(cents) if all(c is not None for c in cents) else None))
+
+
+class AdvectedPoints(Exception):
+    """Raised by :func:`points_track` when the keyframes' points move: their positions are in
+    every keyframe, which must then be read whole."""
+
+
+def points_track(messages: list[tuple[float, dict | None]]) -> KeyframeTrack:
+    """A track of static match points from the first keyframe, with every keyframe's time
+    (the later ones undecoded, None: ``RunContext.read_log``'s ``first_only``) and no samples
+    (d1, d2, sparse and centroid None): what guided matching reads of the keyframes, without
+    the JSON of their samples (0.04-0.06 s of the obstacle dam break's guided run).
+    :class:`AdvectedPoints` when the points move; ValueError as :func:`track_from_messages`."""
+    if not messages:
+        raise ValueError("no keyframes (topic /keyframes is empty or missing)")
+    first = messages[0][1]
+    if not isinstance(first, dict) or bool(first.get("advect", False)):
+        raise AdvectedPoints
+    one = track_from_messages(messages[:1])
+    times = torch.tensor([float(one.times[0]), *(t for t, _ in messages[1:])],
+                         dtype=torch.float64)
+    if len(times) > 1 and not bool((times[1:] > times[:-1]).all()):
+        raise ValueError("keyframe times are not increasing")
+    return replace(one, times=times, x=one.x.expand(len(times), -1, -1), d1=None, d2=None,
+                   sparse=None, centroid=None)
