@@ -420,6 +420,27 @@ Box cells_box(const std::vector<int64_t>& v, const int64_t* n) {
   return b;
 }
 
+// A block's four fields (phi, then M) at grid cells, zero outside the block.
+struct BlockView {
+  const float* data;
+  Box box;
+  int64_t s1, s2, cells;   // the block's sizes along y and z, its cells per field
+
+  BlockView(const Tensor& block, const Box& b)
+      : data(block.data_ptr<float>()), box(b), s1(block.size(2)), s2(block.size(3)),
+        cells(block.size(1) * block.size(2) * block.size(3)) {}
+
+  // the four values at grid cell (i, j, k) into out
+  void at(int64_t i, int64_t j, int64_t k, float* out) const {
+    if (!box.holds(i, j, k)) {
+      for (int ch = 0; ch < 4; ++ch) out[ch] = 0.0f;
+      return;
+    }
+    const int64_t q = ((i - box.lo[0]) * s1 + (j - box.lo[1])) * s2 + (k - box.lo[2]);
+    for (int ch = 0; ch < 4; ++ch) out[ch] = data[ch * cells + q];
+  }
+};
+
 // The position term's data of one update (guide_solve.guide_correction), on the solve's grid:
 // per fine cell the mobility a = max((phi_HR + phi_LR) / 2, a_floor) and the source
 // W e rate_x with e = phi_HR - phi_LR, averaged over each coarse cell of ``factor``^3 fine
@@ -456,12 +477,12 @@ std::tuple<Tensor, Tensor, std::vector<double>> guide_sources(
   int64_t m[3];
   for (int a = 0; a < 3; ++a) m[a] = (n[a] + factor - 1) / factor;
   Tensor a = torch::empty({m[0], m[1], m[2]}, w.options()), rhs = torch::empty_like(a);
-  const float *L = lr.data_ptr<float>(), *H = hr.data_ptr<float>(), *W = w.data_ptr<float>();
+  const BlockView LV(lr, lb), HV(hr, hb);
+  const float* W = w.data_ptr<float>();
   float *A = a.data_ptr<float>(), *R = rhs.data_ptr<float>();
   const float fa = static_cast<float>(a_floor), fl = static_cast<float>(phi_floor);
   const float inv_chi = static_cast<float>(1.0 / chi_full), rate = static_cast<float>(rate_x);
   std::vector<std::array<double, 4>> plane_sums(m[0], {0.0, 0.0, 0.0, 0.0});
-  const float none[4] = {0.0f, 0.0f, 0.0f, 0.0f};
   // the coarse x planes wholly outside the work box hold the floor and no source; the threads
   // share the others
   const int64_t first = std::min(wb.lo[0] / factor, m[0]);
@@ -498,20 +519,8 @@ std::tuple<Tensor, Tensor, std::vector<double>> guide_sources(
               }
               const int64_t c = (i * n[1] + j) * n[2] + k;
               float h[4], l[4];
-              if (hb.holds(i, j, k)) {
-                const int64_t q = ((i - hb.lo[0]) * hr.size(2) + (j - hb.lo[1])) * hr.size(3)
-                                  + (k - hb.lo[2]);
-                for (int ch = 0; ch < 4; ++ch) h[ch] = H[ch * hcells + q];
-              } else {
-                std::copy(none, none + 4, h);
-              }
-              if (lb.holds(i, j, k)) {
-                const int64_t q = ((i - lb.lo[0]) * lr.size(2) + (j - lb.lo[1])) * lr.size(3)
-                                  + (k - lb.lo[2]);
-                for (int ch = 0; ch < 4; ++ch) l[ch] = L[ch * lcells + q];
-              } else {
-                std::copy(none, none + 4, l);
-              }
+              HV.at(i, j, k, h);
+              LV.at(i, j, k, l);
               const float pl = l[0], ph = h[0], wc = W[c];
               sum_a += std::max(0.5f * (ph + pl), fa);
               const float we = wc * (ph - pl);
@@ -592,10 +601,10 @@ std::tuple<Tensor, double> guide_velocity(Tensor lr, std::vector<int64_t> lr_sta
   if (position) psi = psi.contiguous();
   const Box hb = block_box(hr, hr_start, n), lb = block_box(lr, lr_start, n);
   const int64_t b[3] = {hr.size(1), hr.size(2), hr.size(3)}, hcells = b[0] * b[1] * b[2];
-  const int64_t lcells = lr.size(1) * lr.size(2) * lr.size(3);
   Tensor dv = torch::empty_like(hr);
   float* D = dv.data_ptr<float>();
-  const float *L = lr.data_ptr<float>(), *H = hr.data_ptr<float>();
+  const BlockView LV(lr, lb);
+  const float* H = hr.data_ptr<float>();
   const float *W = w.data_ptr<float>(), *S = s.data_ptr<float>();
   const float fl = static_cast<float>(phi_floor);
   const float inv_chi = static_cast<float>(1.0 / chi_full);
@@ -664,12 +673,8 @@ std::tuple<Tensor, double> guide_velocity(Tensor lr, std::vector<int64_t> lr_sta
           largest = std::max(largest, std::sqrt((g[0] * g[0] + g[1] * g[1]) + g[2] * g[2])
                                       * S[c]);
         }
-        float l[4] = {0.0f, 0.0f, 0.0f, 0.0f};
-        if (lb.holds(i, j, k)) {
-          const int64_t ql = ((i - lb.lo[0]) * lr.size(2) + (j - lb.lo[1])) * lr.size(3)
-                             + (k - lb.lo[2]);
-          for (int ch = 0; ch < 4; ++ch) l[ch] = L[ch * lcells + ql];
-        }
+        float l[4];
+        LV.at(i, j, k, l);
         const float pl = l[0], ph = H[q];
         const float wchi = W[c] * std::min(std::max(pl * inv_chi, 0.0f), 1.0f);
         const float il = inverse_phi(pl, fl), ih = inverse_phi(ph, fl);
