@@ -580,3 +580,11 @@ def test_the_points_alone_are_the_whole_tracks_points_and_times(tmp_path):
         points_track([(0.0, {**msgs[0][1], "advect": True})])
     with pytest.raises(ValueError, match="no keyframes"):
         points_track([])
+
+
+def test_a_first_keyframe_that_is_not_an_object_is_a_value_error():
+    from sphgraph.nodes.control.keyframes import AdvectedPoints, points_track
+    with pytest.raises(ValueError, match="keyframe 0: malformed"):
+        track_from_messages([(0.0, [1, 2])])
+    with pytest.raises(AdvectedPoints):              # then read whole: the same ValueError
+        points_track([(0.0, "x")])

@@ -121,6 +121,8 @@ def track_from_messages(messages: list[tuple[float, dict]]) -> KeyframeTrack:
     if not messages:
         raise ValueError("no keyframes (topic /keyframes is empty or missing)")
     first = messages[0][1]
+    if not isinstance(first, dict):
+        raise ValueError("keyframe 0: malformed (not a JSON object)")
     k = int(first.get("count", -1))
     radius, weight = first.get("radius"), first.get("weight")
     times, xs, d1s, d2s, sparse, cents = [], [], [], [], [], []
