@@ -135,6 +135,10 @@ def _format_summary(log) -> str:
                      f"{s['message_count']} messages in {s['chunk_count']} chunks")
     else:
         lines.append("  no messages")
+    att = s.get("attachments", {"count": 0})
+    if att["count"]:
+        lines.append(f"  attachments: {att['count']} ({att['bytes'] / 1e6:.3g} MB; the guide "
+                     "frames' values: docs/control.md)")
     lines.append("  topics:")
     width = max([len(t) for t in s["topics"]] + [5])
     for topic, info in s["topics"].items():

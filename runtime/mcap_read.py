@@ -198,6 +198,7 @@ def summary(path: str | Path) -> dict[str, Any]:
                             "message_encoding": str, "count": int}},
          "message_count": int, "start_time": s or None, "end_time": s or None,
          "duration": s (0.0 when empty), "chunk_count": int, "metadata": [record names],
+         "attachments": {"count": int, "bytes": int} (their data),
          "complete": bool, "damage": None or one line saying what was recovered}
 
     Uses the summary section; a file without one (killed, truncated) is scanned from the start
@@ -224,9 +225,10 @@ def summary(path: str | Path) -> dict[str, Any]:
             end = stats.message_end_time / 1e9 if total else None
             chunk_count = int(stats.chunk_count)
             metadata_names = [m.name for m in summ.metadata_indexes]
+            attached = [int(a.data_size) for a in summ.attachment_indexes]
             complete, damage = True, None
         else:  # no (readable) summary section: scan what is there
-            rec = recover_messages(p)
+            rec = recover_messages(p, attachments="")
             start_ns = end_ns = None
             for schema, ch, msg in rec.raw():
                 entry = topics.setdefault(ch.topic, _topic_entry(schema, ch))
@@ -238,6 +240,7 @@ def summary(path: str | Path) -> dict[str, Any]:
             end = end_ns / 1e9 if end_ns is not None else None
             chunk_count = rec.report.chunks
             metadata_names = list(rec.report.metadata)
+            attached = [len(d) for d in rec.attachments.values()]
             complete = rec.report.complete and not rec.report.bad_chunks
             damage = None if complete else rec.report.describe()
     except _PARSE_ERRORS as exc:
@@ -255,6 +258,7 @@ def summary(path: str | Path) -> dict[str, Any]:
         "duration": (end - start) if total else 0.0,
         "chunk_count": chunk_count,
         "metadata": metadata_names,
+        "attachments": {"count": len(attached), "bytes": sum(attached)},
         "complete": complete,
         "damage": damage,
     }

@@ -188,3 +188,17 @@ def test_a_blocks_record_is_the_whole_grids():
         guide_record(0.0, 0, 0.045, GRID, Block(f), "/guide/0")
     empty = guide_record(0.0, 0, 0.045, GRID, Block(torch.zeros(4, 2, 2, 2), (5, 5, 5)), "g")
     assert empty[0]["box"] == [[0, 0, 0], [0, 0, 0]]
+
+
+def test_the_files_summary_counts_its_attachments(tmp_path, capsys):
+    from sphgraph.runtime.cli import main
+    from sphgraph.runtime.mcap_read import summary
+    _, path = write_frames(tmp_path / "r", 2)
+    att = summary(path)["attachments"]
+    assert att["count"] == 4 and att["bytes"] > 2 * len(b"unrelated")
+    raw = path.read_bytes()                  # cut: no summary section, the scan counts them
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(raw[:raw.find(b"/guide/1")])
+    assert summary(cut)["attachments"]["count"] == 2
+    assert main(["replay", str(path)]) == 0
+    assert "attachments: 4 (" in capsys.readouterr().out
