@@ -197,11 +197,13 @@ class NeighbourList:
         """Whether the list still holds every pair within the support of ``p``: searched with
         this ``skin`` over the same particles (:meth:`comparable`), and no particle moved half
         the skin (less a rounding margin) since the search. ``moved``: this list's
-        :meth:`displacement` for ``p`` when the caller has it, else it is measured (one host
-        sync)."""
-        if skin <= 0 or self.skin != skin or not self.comparable(p, boundary):
+        :meth:`displacement` for ``p`` when the caller has it (``p`` then known comparable),
+        else both are checked here (one host sync)."""
+        if skin <= 0 or self.skin != skin:
             return False
         if moved is None:
+            if not self.comparable(p, boundary):
+                return False
             moved = self.displacement(p)
         return moved is not None and moved[0] < 0.5 * skin - moved[1]
 

@@ -135,7 +135,7 @@ def _format_summary(log) -> str:
                      f"{s['message_count']} messages in {s['chunk_count']} chunks")
     else:
         lines.append("  no messages")
-    att = s.get("attachments", {"count": 0})
+    att = s["attachments"]
     if att["count"]:
         lines.append(f"  attachments: {att['count']} ({att['bytes'] / 1e6:.3g} MB; the guide "
                      "frames' values: docs/control.md)")

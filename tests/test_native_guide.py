@@ -14,7 +14,7 @@ import torch
 import torch.nn.functional as F
 
 from sphgraph.nodes.control import guide_grid, guide_solve, guide_track
-from sphgraph.nodes.control.guide_block import Block, hull
+from sphgraph.nodes.control.guide_block import Block
 from sphgraph.nodes.control.guide_grid import GuideGrid
 from sphgraph.nodes.control.guide_solve import screened_poisson, screened_poisson_torch
 from sphgraph.nodes.native_build import GUIDE_KERNELS
@@ -227,12 +227,11 @@ def test_native_correction_terms_are_the_torch_terms(ext, shape, factor, rate_x)
     factor = min(factor, *shape)
     lb, block, w, s = blocks(shape, seed=sum(shape) + factor)
     lr, hr = lb.whole(shape), block.whole(shape)
-    work = hull((lb.start, lb.stop), (block.start, block.stop))
     a_t, rhs_t, sums_t = guide_solve.sources_torch(lr, hr, w, rate_x)
     a_t, rhs_t = restrict(a_t, factor), restrict(rhs_t, factor)
     a_n, rhs_n, sums_n = ext.guide_sources(lb.values, list(lb.start), block.values,
-                                           list(block.start), w, [*work[0], *work[1]], factor,
-                                           rate_x, guide_solve.A_FLOOR, guide_grid.PHI_FLOOR,
+                                           list(block.start), w, factor, rate_x,
+                                           guide_solve.A_FLOOR, guide_grid.PHI_FLOOR,
                                            guide_solve.CHI_FULL)
     if factor == 1:
         assert torch.equal(a_n, a_t)
@@ -262,25 +261,21 @@ def test_native_correction_terms_are_the_torch_terms(ext, shape, factor, rate_x)
 
 
 def test_a_coarse_cell_beyond_the_fluid_is_the_floor_and_no_source(ext):
-    """Cells outside the work box are not visited: on the solve's grid they hold the mobility
-    floor and no source, the average the torch path makes of them."""
+    """Cells outside the box of both blocks are not visited: on the solve's grid they hold the
+    mobility floor and no source, the average the torch path makes of them."""
     shape = (20, 10, 12)
     lr = torch.zeros(4, *shape)
     lr[0, 2:5, 2:5, 2:5] = 0.8
     lb = Block.crop(lr, (2, 2, 2), (5, 5, 5))
     block = Block(torch.zeros(4, 3, 3, 3), (3, 3, 3))
     w = torch.ones(shape)
-    a, rhs, sums = ext.guide_sources(lb.values, [2, 2, 2], block.values, [3, 3, 3], w,
-                                     [2, 2, 2, 6, 6, 6], 2, 10.0, guide_solve.A_FLOOR,
-                                     guide_grid.PHI_FLOOR, guide_solve.CHI_FULL)
+    a, rhs, sums = ext.guide_sources(lb.values, [2, 2, 2], block.values, [3, 3, 3], w, 2,
+                                     10.0, guide_solve.A_FLOOR, guide_grid.PHI_FLOOR,
+                                     guide_solve.CHI_FULL)
     assert a.shape == (10, 5, 6)
     assert float(a[5:].min()) == float(a[5:].max()) == pytest.approx(guide_solve.A_FLOOR)
     assert not bool(rhs[5:].any()) and float(rhs[1, 1, 1]) == pytest.approx(-0.8 * 10.0)
     assert sums[0] == pytest.approx(27 * 0.8, rel=1e-6)       # sum |W e|: the LR fluid alone
-    for work in ([4, 4, 4, 6, 6, 6], [2, 2, 2, 5, 5, 5]):      # not holding hr's, lr's block
-        with pytest.raises(RuntimeError, match="must hold hr's block and lr's"):
-            ext.guide_sources(lb.values, [2, 2, 2], block.values, [3, 3, 3], w, work, 2, 10.0,
-                              guide_solve.A_FLOOR, guide_grid.PHI_FLOOR, guide_solve.CHI_FULL)
 
 
 def test_native_guide_correction_is_the_torch_correction(ext, monkeypatch):
@@ -358,7 +353,7 @@ def test_the_split_kernels_give_the_same_result_at_any_thread_count(ext):
                 ext.guide_velocity(lr[:, 5:70], [5, 0, 0], hr[:, 10:80, 5:30], [10, 5, 0], w, s,
                                    psi[::2, ::2, ::2].contiguous(), 2, grid.cell, 0.3, 0.5,
                                    guide_grid.PHI_FLOOR, guide_solve.CHI_FULL)[0],
-                *ext.guide_sources(lr, [0, 0, 0], hr, [0, 0, 0], w, [0, 0, 0, *shape], 2, 50.0,
+                *ext.guide_sources(lr, [0, 0, 0], hr, [0, 0, 0], w, 2, 50.0,
                                    guide_solve.A_FLOOR, guide_grid.PHI_FLOOR,
                                    guide_solve.CHI_FULL)[:2])
 

@@ -57,14 +57,9 @@ class KeyframeController(Node):
         path = Path(self.params.keyframes)
         topics = [w[0] for w in wanted]
         try:
-            if attachments is None and not first_only:
-                messages, damage = ctx.read_topics(str(path), topics)
-                tracks = [parse(messages[topic]) for topic, parse, _ in wanted]
-            else:
-                messages, attached, damage = ctx.read_log(str(path), topics, attachments,
-                                                          first_only)
-                tracks = [parse(messages[topic]) if attachments is None else
-                          parse(messages[topic], attached) for topic, parse, _ in wanted]
+            messages, attached, damage = ctx.read_log(str(path), topics, attachments, first_only)
+            tracks = [parse(messages[topic]) if attachments is None else
+                      parse(messages[topic], attached) for topic, parse, _ in wanted]
         except ValueError as e:  # the reader's errors name the file already
             text = str(e) if str(e).startswith(str(path)) else f"{path}: {e}"
             raise NodeError(self.id, text, "keyframes") from None

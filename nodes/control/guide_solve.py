@@ -53,7 +53,7 @@ from dataclasses import dataclass
 import torch
 import torch.nn.functional as F
 
-from sphgraph.nodes.control.guide_block import Block, hull
+from sphgraph.nodes.control.guide_block import Block
 from sphgraph.nodes.control.guide_grid import PHI_FLOOR, GuideGrid, magnitude, native_kernels
 
 A_FLOOR = 0.02        # mobility of empty cells, as a volume fraction
@@ -238,13 +238,12 @@ def guide_correction(grid: GuideGrid, lr: Block, hr: Block, region: torch.Tensor
     w, s = region[0].float().contiguous(), region[1].float().contiguous()
     factor = max(1, min(coarsening, *grid.shape))
     if ext is None:
-        return _correction_torch(grid, lr.whole(grid.shape).float(), hr, w, s, beta, rate_x,
-                                 length, max_speed, tolerance, max_iterations, factor)
+        return _correction_torch(grid, lr, hr, w, s, beta, rate_x, length, max_speed, tolerance,
+                                 max_iterations, factor)
     lv, ls = lr.values.float().contiguous(), list(lr.start)
     values, start = hr.values.float().contiguous(), list(hr.start)
-    work = hull((lr.start, lr.stop), (hr.start, hr.stop))
-    a, rhs, sums = ext.guide_sources(lv, ls, values, start, w, [*work[0], *work[1]], factor,
-                                     float(rate_x), A_FLOOR, PHI_FLOOR, CHI_FULL)
+    a, rhs, sums = ext.guide_sources(lv, ls, values, start, w, factor, float(rate_x), A_FLOOR,
+                                     PHI_FLOOR, CHI_FULL)
     psi, it, res, conv = None, 0, 0.0, True
     if rate_x > 0:
         sol = screened_poisson(a, rhs, grid.cell * factor, length, tolerance, max_iterations)
@@ -265,14 +264,14 @@ def _ratios(sums: list[float]) -> tuple[float, float]:
 def _correction_torch(grid, lr, hr, w, s, beta, rate_x, length, max_speed, tolerance,
                       max_iterations, factor) -> GuideCorrection:
     """:func:`guide_correction` as torch operations over the whole grid (any device)."""
-    hrw = hr.whole(grid.shape).float()
-    a, rhs, sums = sources_torch(lr, hrw, w, rate_x)
+    lrw, hrw = lr.whole(grid.shape).float(), hr.whole(grid.shape).float()
+    a, rhs, sums = sources_torch(lrw, hrw, w, rate_x)
     psi, it, res, conv = None, 0, 0.0, True
     if rate_x > 0:
         sol = coarsened_screened_poisson(a, rhs, grid.cell, factor, length, tolerance,
                                          max_iterations)
         psi, it, res, conv = sol.psi, sol.iterations, sol.residual, sol.converged
-    dv, gs = velocity_torch(grid, lr, hrw, w, s, psi, beta, max_speed)
+    dv, gs = velocity_torch(grid, lrw, hrw, w, s, psi, beta, max_speed)
     block = Block.crop(torch.cat([dv, s.unsqueeze(0)]), hr.start, hr.stop)
     inside = Block.crop(gs.unsqueeze(0), hr.start, hr.stop).values
     largest = float(inside.max()) if inside.numel() else 0.0

@@ -214,48 +214,51 @@ class GuideTrack:
         what an update at a frame's own time reads, with no whole grid made of it."""
         key = ("block", i)
         if key not in self._decoded:
-            values, b = self._values(i)
+            b = self._stored_box(i)
             size = [b[a + 3] - b[a] for a in range(3)]
+            count = size[0] * size[1] * size[2]
+            m = self.messages[i]
+            try:
+                if m["encoding"] == ATTACHED:
+                    raw = zstandard.ZstdDecompressor().decompress(
+                        self.attachments[m["attachment"]], max_output_size=8 * count,
+                        allow_extra_data=False)
+                    values = unpack_half(raw, 4 * count)
+                else:
+                    values = torch.cat([decode(m["phi"], count), decode(m["momentum"], 3 * count)])
+            except (KeyError, TypeError, ValueError, AttributeError, zstandard.ZstdError) as e:
+                raise self._malformed(i, e) from None
             self._keep(key, Block(values.reshape(4, *size), tuple(b[:3])))
         return self._decoded[key]
 
     def _frame(self, i: int) -> tuple[torch.Tensor, torch.Tensor]:
         """(fields, d phi / dt = -div M) of guide frame i over the whole grid, decoded and
         differentiated once (the Hermite form between frames needs both)."""
-        if i in self._decoded:
-            return self._decoded[i]
-        values, b = self._values(i)
-        shape = self.grid.shape
-        ext = native_kernels()
-        if ext is not None:     # one native call: the whole grid and d phi / dt (bit for bit)
-            whole = [] if list(b) == [0, 0, 0, *shape] else list(b)
-            entry = ext.frame_from_values(values, list(shape), float(self.grid.cell), whole)
-        else:
-            size = [b[a + 3] - b[a] for a in range(3)]
-            f = torch.zeros(4, *shape)
-            f[:, b[0]:b[3], b[1]:b[4], b[2]:b[5]] = values.reshape(4, *size)
-            entry = (f, -self.divergence(f[1:]))
-        self._keep(i, entry)
-        return entry
+        if i not in self._decoded:
+            blk, shape = self.block(i), self.grid.shape
+            ext = native_kernels()
+            if ext is not None:   # one native call: the whole grid and d phi / dt (bit for bit)
+                entry = ext.frame_from_values(blk.values, list(shape), float(self.grid.cell),
+                                              [*blk.start, *blk.stop])
+            else:
+                f = blk.whole(shape)
+                entry = (f, -self.divergence(f[1:]))
+            self._keep(i, entry)
+        return self._decoded[i]
 
-    def _values(self, i: int) -> tuple[torch.Tensor, list[int]]:
-        """(values, box): guide frame i's decoded values (phi, then M, over the box, float32)
-        and its box (i0, j0, k0, i1, j1, k1); ValueError naming the frame if malformed."""
-        m, shape = self.messages[i], self.grid.shape
+    def _stored_box(self, i: int) -> list[int]:
+        """Frame i's box (i0, j0, k0, i1, j1, k1): as stored, the whole grid for a frame
+        without one, no cells at all for one empty along some axis; ValueError naming the
+        frame if it is not inside the grid."""
+        shape = self.grid.shape
         try:
-            b = _box(m, shape) or [0, 0, 0, *shape]
-            count = (b[3] - b[0]) * (b[4] - b[1]) * (b[5] - b[2])
-            if count == 0:
-                b = [0, 0, 0, 0, 0, 0]           # empty along some axis: no cells at all
-            if m["encoding"] == ATTACHED:
-                raw = zstandard.ZstdDecompressor().decompress(
-                    self.attachments[m["attachment"]], max_output_size=8 * count,
-                    allow_extra_data=False)
-                return unpack_half(raw, 4 * count), b
-            return torch.cat([decode(m["phi"], count), decode(m["momentum"], 3 * count)]), b
-        except (KeyError, TypeError, ValueError, AttributeError, zstandard.ZstdError) as e:
-            raise ValueError(f"guide frame {i} (t = {self.times[i]:.6g} s): malformed "
-                             f"({e})") from None
+            b = _box(self.messages[i], shape) or [0, 0, 0, *shape]
+        except (TypeError, ValueError) as e:
+            raise self._malformed(i, e) from None
+        return b if all(b[a] < b[a + 3] for a in range(3)) else [0, 0, 0, 0, 0, 0]
+
+    def _malformed(self, i: int, e: Exception) -> ValueError:
+        return ValueError(f"guide frame {i} (t = {self.times[i]:.6g} s): malformed ({e})")
 
     def _keep(self, key, entry) -> None:
         """Cache a decoded frame, the last few only."""
@@ -301,25 +304,14 @@ class GuideTrack:
     def box_at(self, t: float) -> tuple[tuple[int, ...], tuple[int, ...]]:
         """(start, stop): the cells outside which the fields :meth:`at` gives for t are zero:
         a frame's stored box; between two frames both boxes and a cell around them (the
-        Hermite form's d phi / dt = -div M reaches a cell beyond M); the whole grid for a
-        frame stored whole."""
-        shape = self.grid.shape
+        Hermite form's d phi / dt = -div M reaches a cell beyond M)."""
         frames = self._span(t)[2]
-        boxes = []
-        for i in frames:
-            try:
-                b = _box(self.messages[i], shape)
-            except (TypeError, ValueError) as e:
-                raise ValueError(f"guide frame {i} (t = {self.times[i]:.6g} s): malformed "
-                                 f"({e})") from None
-            if b is None:
-                return (0, 0, 0), tuple(shape)
-            boxes.append((tuple(b[:3]), tuple(b[3:])))
-        lo, hi = hull(*boxes)
+        boxes = [self._stored_box(i) for i in frames]
+        lo, hi = hull(*((tuple(b[:3]), tuple(b[3:])) for b in boxes))
         if len(frames) == 1:
             return lo, hi
         return (tuple(max(a - 1, 0) for a in lo),
-                tuple(min(b + 1, n) for b, n in zip(hi, shape)))
+                tuple(min(b + 1, n) for b, n in zip(hi, self.grid.shape)))
 
     def divergence(self, m: torch.Tensor) -> torch.Tensor:
         """div M (nx, ny, nz) by central differences (one-sided at the faces)."""

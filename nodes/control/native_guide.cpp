@@ -407,17 +407,17 @@ Box block_box(const Tensor& block, const std::vector<int64_t>& start, const int6
   return b;
 }
 
-// the box (i0, j0, k0, i1, j1, k1) of a grid n, checked to lie in it
-Box cells_box(const std::vector<int64_t>& v, const int64_t* n) {
-  TORCH_CHECK(v.size() == 6, "box: (i0, j0, k0, i1, j1, k1)");
-  Box b{};
-  for (int a = 0; a < 3; ++a) {
-    b.lo[a] = v[a];
-    b.hi[a] = v[3 + a];
-    TORCH_CHECK(0 <= b.lo[a] && b.lo[a] <= b.hi[a] && b.hi[a] <= n[a],
-                "box: cells outside the grid");
+// the smallest box holding two blocks' boxes, ``count`` their cells (a block of none holds
+// nothing: it is left out; two such: an empty box)
+Box hull_of(const Box& a, int64_t a_count, const Box& b, int64_t b_count) {
+  if (a_count == 0) return b_count == 0 ? Box{} : b;
+  if (b_count == 0) return a;
+  Box h{};
+  for (int k = 0; k < 3; ++k) {
+    h.lo[k] = std::min(a.lo[k], b.lo[k]);
+    h.hi[k] = std::max(a.hi[k], b.hi[k]);
   }
-  return b;
+  return h;
 }
 
 // A block's four fields (phi, then M) at grid cells, zero outside the block.
@@ -449,13 +449,12 @@ struct BlockView {
 // sum W phi_LR, sum W chi phi_HR and sum W chi phi_HR |u_LR - u_HR| (float64; per coarse x
 // plane, then over the planes in order: the same at any thread count). lr, hr: (4, ...)
 // blocks, the preview's and the HR fields over the cells from ``lr_start``, ``hr_start``
-// (zero elsewhere); w: the region's weights (nx, ny, nz); all float32. ``work`` (i0, j0, k0,
-// i1, j1, k1): a box holding both blocks: a fine cell outside it has a = a_floor and no
-// source, a coarse cell wholly outside it is not visited.
+// (zero elsewhere); w: the region's weights (nx, ny, nz); all float32. Outside the box holding
+// both blocks (the work box) a fine cell has a = a_floor and no source, and a coarse cell
+// wholly outside it is not visited.
 std::tuple<Tensor, Tensor, std::vector<double>> guide_sources(
     Tensor lr, std::vector<int64_t> lr_start, Tensor hr, std::vector<int64_t> hr_start, Tensor w,
-    std::vector<int64_t> work, int64_t factor, double rate_x, double a_floor, double phi_floor,
-    double chi_full) {
+    int64_t factor, double rate_x, double a_floor, double phi_floor, double chi_full) {
   TORCH_CHECK(lr.dim() == 4 && lr.size(0) == 4 && hr.dim() == 4 && hr.size(0) == 4,
               "lr, hr: (4, n0, n1, n2)");
   TORCH_CHECK(w.dim() == 3, "w: (nx, ny, nz)");
@@ -467,13 +466,9 @@ std::tuple<Tensor, Tensor, std::vector<double>> guide_sources(
   w = w.contiguous();
   const int64_t n[3] = {w.size(0), w.size(1), w.size(2)};
   const Box lb = block_box(lr, lr_start, n), hb = block_box(hr, hr_start, n);
-  const Box wb = cells_box(work, n);
   const int64_t hcells = hr.size(1) * hr.size(2) * hr.size(3);
   const int64_t lcells = lr.size(1) * lr.size(2) * lr.size(3);
-  for (int a = 0; a < 3; ++a)       // (a block of no cells holds nothing: anywhere will do)
-    TORCH_CHECK((hcells == 0 || (wb.lo[a] <= hb.lo[a] && hb.hi[a] <= wb.hi[a])) &&
-                (lcells == 0 || (wb.lo[a] <= lb.lo[a] && lb.hi[a] <= wb.hi[a])),
-                "work: must hold hr's block and lr's");
+  const Box wb = hull_of(lb, lcells, hb, hcells);
   int64_t m[3];
   for (int a = 0; a < 3; ++a) m[a] = (n[a] + factor - 1) / factor;
   Tensor a = torch::empty({m[0], m[1], m[2]}, w.options()), rhs = torch::empty_like(a);
@@ -833,34 +828,40 @@ Tensor decode_half(const std::string& text, int64_t count) {
   return out;
 }
 
-// One guide frame from its values over ``box`` (block: phi, then the three components of M,
-// each (i1 - i0, j1 - j0, k1 - k0) in C order; box empty: the whole grid): (fields
-// (4, nx, ny, nz), zero outside the box, and d phi / dt = -div M by torch.gradient's
-// differences: central inside, one-sided at the faces, 0 along an axis of one cell; the axes
-// summed x, y, z as GuideTrack.divergence, over the box and a cell around it, zero beyond).
-std::tuple<Tensor, Tensor> frame_from_block(const float* block, std::vector<int64_t> shape,
-                                            double cell, std::vector<int64_t> box) {
+// One guide frame over the whole grid from its decoded values over ``box`` (i0, j0, k0, i1,
+// j1, k1): values phi, then the three components of M, each (i1 - i0, j1 - j0, k1 - k0) in C
+// order. Returns (fields (4, nx, ny, nz), zero outside the box, and d phi / dt = -div M by
+// torch.gradient's differences: central inside, one-sided at the faces, 0 along an axis of
+// one cell; the axes summed x, y, z as GuideTrack.divergence, over the box and a cell around
+// it, zero beyond).
+std::tuple<Tensor, Tensor> frame_from_values(Tensor values, std::vector<int64_t> shape,
+                                             double cell, std::vector<int64_t> box) {
+  TORCH_CHECK(values.scalar_type() == torch::kFloat && values.device().is_cpu(),
+              "values: float32 on the CPU");
+  TORCH_CHECK(shape.size() == 3 && box.size() == 6, "shape: three values, box: six");
+  for (int a = 0; a < 3; ++a)
+    if (!(0 <= box[a] && box[a] <= box[3 + a] && box[3 + a] <= shape[a]))
+      throw pybind11::value_error("box: outside the grid");
   const int64_t nx = shape[0], ny = shape[1], nz = shape[2], n = nx * ny * nz;
-  Tensor f = torch::empty({4, nx, ny, nz}, torch::kFloat);
+  const int64_t i0 = box[0], j0 = box[1], k0 = box[2];
+  const int64_t bx = box[3] - i0, by = box[4] - j0, bz = box[5] - k0;
+  if (values.numel() != 4 * bx * by * bz)
+    throw pybind11::value_error("a frame holds " + std::to_string(values.numel()) +
+                                " values, its box " + std::to_string(4 * bx * by * bz));
+  values = values.contiguous();
+  const float* block = values.data_ptr<float>();
+  Tensor f = torch::zeros({4, nx, ny, nz}, torch::kFloat);
   float* F = f.data_ptr<float>();
-  if (box.empty()) {
-    std::copy(block, block + 4 * n, F);
-  } else {
-    const int64_t i0 = box[0], j0 = box[1], k0 = box[2];
-    const int64_t bx = box[3] - i0, by = box[4] - j0, bz = box[5] - k0;
-    std::fill(F, F + 4 * n, 0.0f);
-    for (int64_t c = 0; c < 4; ++c)
-      for (int64_t i = 0; i < bx; ++i)
-        for (int64_t j = 0; j < by; ++j)
-          std::copy_n(block + ((c * bx + i) * by + j) * bz, bz,
-                      F + c * n + ((i0 + i) * ny + (j0 + j)) * nz + k0);
+  for (int64_t c = 0; c < 4; ++c)
+    for (int64_t i = 0; i < bx; ++i)
+      for (int64_t j = 0; j < by; ++j)
+        std::copy_n(block + ((c * bx + i) * by + j) * bz, bz,
+                    F + c * n + ((i0 + i) * ny + (j0 + j)) * nz + k0);
+  int64_t lo[3], hi[3];
+  for (int a = 0; a < 3; ++a) {
+    lo[a] = std::max<int64_t>(box[a] - 1, 0);
+    hi[a] = std::min<int64_t>(box[3 + a] + 1, shape[a]);
   }
-  int64_t lo[3] = {0, 0, 0}, hi[3] = {nx, ny, nz};
-  if (!box.empty())
-    for (int a = 0; a < 3; ++a) {
-      lo[a] = std::max<int64_t>(box[a] - 1, 0);
-      hi[a] = std::min<int64_t>(box[3 + a] + 1, shape[a]);
-    }
   Tensor rate = torch::zeros({nx, ny, nz}, torch::kFloat);
   float* R = rate.data_ptr<float>();
   const float h = static_cast<float>(cell);
@@ -876,31 +877,6 @@ std::tuple<Tensor, Tensor> frame_from_block(const float* block, std::vector<int6
         }
   });
   return {f, rate};
-}
-
-// the number of values a frame over ``box`` holds per field (the whole grid: box empty),
-// the box checked to lie in the grid
-int64_t frame_cells(const std::vector<int64_t>& shape, const std::vector<int64_t>& box) {
-  TORCH_CHECK(shape.size() == 3, "shape: three values");
-  if (box.empty()) return shape[0] * shape[1] * shape[2];
-  if (box.size() != 6) throw pybind11::value_error("box: six values");
-  for (int a = 0; a < 3; ++a)
-    if (!(0 <= box[a] && box[a] <= box[3 + a] && box[3 + a] <= shape[a]))
-      throw pybind11::value_error("box: outside the grid");
-  return (box[3] - box[0]) * (box[4] - box[1]) * (box[5] - box[2]);
-}
-
-// One guide frame over the whole grid from its decoded values over ``box`` (phi, then M;
-// (i0, j0, k0, i1, j1, k1), empty for the whole grid): frame_from_block.
-std::tuple<Tensor, Tensor> frame_from_values(Tensor values, std::vector<int64_t> shape,
-                                             double cell, std::vector<int64_t> box) {
-  TORCH_CHECK(values.scalar_type() == torch::kFloat && values.device().is_cpu(),
-              "values: float32 on the CPU");
-  values = values.contiguous();
-  if (values.numel() != 4 * frame_cells(shape, box))
-    throw pybind11::value_error("a frame holds " + std::to_string(values.numel()) +
-                                " values, its box " + std::to_string(4 * frame_cells(shape, box)));
-  return frame_from_block(values.data_ptr<float>(), shape, cell, box);
 }
 
 // float16 little-endian values of f (float32, C order), byte-shuffled: every value's low
