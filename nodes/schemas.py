@@ -621,16 +621,16 @@ def scene_update_spheres(
         diameter = diameter.detach().cpu().numpy()
     d = np.broadcast_to(np.asarray(diameter, dtype=np.float64), (len(c),))
     rgba = _rgba(color)
-    spheres = [
+    spheres = [     # Python floats from tolist(): indexing numpy arrays per value is 4x slower
         {
             "pose": {
-                "position": {"x": float(p[0]), "y": float(p[1]), "z": float(p[2])},
+                "position": {"x": px, "y": py, "z": pz},
                 "orientation": {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0},
             },
-            "size": {"x": float(di), "y": float(di), "z": float(di)},
+            "size": {"x": di, "y": di, "z": di},
             "color": dict(rgba),
         }
-        for p, di in zip(c, d)
+        for (px, py, pz), di in zip(c.tolist(), d.tolist())
     ]
     return {"deletions": [], "entities": [_scene_entity(time, entity_id, frame_id,
                                                         spheres=spheres)]}

@@ -46,6 +46,7 @@ from pathlib import Path, PurePosixPath, PureWindowsPath
 from typing import Any, Mapping, Sequence
 
 import mcap
+import orjson
 from mcap.well_known import MessageEncoding, SchemaEncoding
 from mcap.writer import CompressionType, IndexType, Writer
 
@@ -110,13 +111,18 @@ def _sanitize(obj: Any) -> Any:
 
 
 def encode_json(message: Mapping[str, Any]) -> bytes:
-    """Compact UTF-8 JSON; NaN/Inf become ``null`` so the file stays valid JSON."""
+    """Compact UTF-8 JSON; NaN/Inf become ``null`` so the file stays valid JSON.
+
+    Encoded by orjson (a keyframe's or a scene update's thousands of floats: 8-10x faster
+    than the standard library, the floats written in their shortest round-trip form, so
+    they read back the same); the standard library for what orjson refuses (integers
+    beyond 64 bits)."""
     try:
-        text = json.dumps(message, separators=(",", ":"), allow_nan=False, default=_json_default)
-    except ValueError:
-        text = json.dumps(
-            _sanitize(message), separators=(",", ":"), allow_nan=False, default=_json_default
-        )
+        return orjson.dumps(message, default=_json_default, option=orjson.OPT_NON_STR_KEYS)
+    except orjson.JSONEncodeError:
+        pass    # an integer beyond 64 bits, or a type neither encodes: the fallback says which
+    text = json.dumps(_sanitize(message), separators=(",", ":"), allow_nan=False,
+                      default=_json_default)
     return text.encode("utf-8")
 
 

@@ -19,7 +19,7 @@ from sphgraph.nodes.control.sampling import point_pairs, sample, sample_points
 from sphgraph.nodes.errors import NodeError
 from sphgraph.runtime.cli import main
 from sphgraph.runtime.mcap_read import RecoveryReport, recover_messages, scan_from
-from sphgraph.runtime.session import run_graph
+from sphgraph.runtime.session import default_registry, run_graph
 from tests.helpers import ctx, fluid_box, resolved
 
 
@@ -512,6 +512,14 @@ def test_advect_without_state_is_a_clear_error(tmp_path):
         run_graph(graph_from_dict(g, "adv"), until=0.01, progress=False)
 
 
+PREVIEW_OWN = {"max_dt"}   # a preview may take its own steps (the obstacle's: its CFL limit)
+
+
+def effective_params(node: dict) -> dict:
+    """A node's parameters with every default filled in (what the run uses)."""
+    return default_registry().get(node["type"]).Params(**node.get("params", {})).model_dump()
+
+
 @pytest.mark.parametrize("scene", ["splash", "dam_break", "collision", "dam_break_obstacle"])
 @pytest.mark.parametrize("kind", ["preview", "controlled", "blended", "guided"])
 def test_control_graphs_add_only_control_to_their_plain_twin(scene, kind):
@@ -523,9 +531,13 @@ def test_control_graphs_add_only_control_to_their_plain_twin(scene, kind):
     assert extra and all(n["type"] in control for n in extra)
     for n in base["nodes"]:
         (m,) = [m for m in g["nodes"] if m["id"] == n["id"]]
+        assert m["type"] == n["type"]
+        mine, theirs = effective_params(m), effective_params(n)
         if n["id"] == "res":
-            m = {**m, "params": {**m["params"], "level": n["params"]["level"]}}
-        assert m == n
+            mine["level"] = theirs["level"]
+        if kind == "preview" and n["type"].startswith("solver."):
+            mine.update({k: theirs[k] for k in PREVIEW_OWN})
+        assert mine == theirs, f"{scene}_{kind}: node {n['id']}"
     assert all(e in g["edges"] for e in base["edges"])
     # the plain graphs pay nothing for control: no control node at all
     assert not any(n["type"] in control for n in base["nodes"])
