@@ -5,7 +5,8 @@ Backends (``nodes.search``): ``auto`` (the default: ``native`` on the CPU when i
 ``cell_list`` (counting sort by cell, scan of the 27 neighbouring cells, pure torch, every
 device), ``native`` (the same idea in C++ / OpenMP, CPU only, compiled once at first use, 3x
 faster than cell_list at 100k points; the walls are searched with ``radius_pairs`` against the
-static samples),
+static samples; it also returns the pairs' row offsets and their geometry, dx and r, made in
+its output pass, the values ``pair_geometry`` gives: 1-2.5 % of a step, docs/benchmarks.md),
 ``cluster`` (torch-cluster's radius search; on CUDA it is brute force and it truncates at
 ``max_neighbors``, which here is an error, never silent), ``brute``.
 
@@ -64,7 +65,7 @@ from sphgraph.nodes.pairs import pair_geometry
 from sphgraph.nodes.rows import Rows
 from sphgraph.nodes.search import NeighbourOverflowError, auto_backend, build_index, query_index, \
     radius_pairs
-from sphgraph.nodes.search.native import NativeUnavailableError
+from sphgraph.nodes.search.native import NativeUnavailableError, SearchRows, radius_rows_native
 from sphgraph.nodes.types import BOUNDARY, NEIGHBOUR_LIST, NEIGHBOURS, PARTICLES, Boundary, \
     NeighbourList, Neighbours, Particles
 
@@ -109,6 +110,7 @@ class NeighbourSearch(Node):
         moved = None
         if verlet is not None and skin > 0 and verlet.comparable(particles, boundary):
             moved = verlet.displacement(particles)
+        found = None                                # the pairs' geometry, if the search made it
         if moved is not None and verlet.holds(particles, boundary, skin, moved):
             nl = verlet.reused()                    # every pair within h is still in it
         else:
@@ -118,9 +120,9 @@ class NeighbourSearch(Node):
                          f"and {{\"verlet\": {{\"next\": \"{self.id}.verlet\"}}}} under state")
             if moved is not None and self.params.adaptive:
                 use = skin_to_use(skin, moved[0] / (verlet.age + 1))
-            nl = self._search(particles, boundary, use, verlet, keep_x=skin > 0)
+            nl, found = self._search(particles, boundary, use, verlet, keep_x=skin > 0)
         nb = with_geometry(particles.x, boundary, nl.rows, nl.j, nl.wall_rows, nl.bj, h,
-                           cutoff=h + nl.skin)
+                           cutoff=h + nl.skin, found=found)
         return {"neighbours": nb, "verlet": nl}
 
     def _resolve(self, ctx, device: torch.device) -> str:
@@ -136,13 +138,40 @@ class NeighbourSearch(Node):
         return backend
 
     def _search(self, particles: Particles, boundary: Boundary | None, skin: float,
-                last: NeighbourList | None, keep_x: bool) -> NeighbourList:
-        """A new list within h + skin; the wall index of ``last`` serves again for the same
-        boundary and radius. ``keep_x``: keep the positions of the search (to tell at the next
-        step how far the particles moved: whenever the node has a skin, even if this search
-        has none)."""
-        params, x, backend = self.params, particles.x, self.backend
-        radius = particles.support + skin
+                last: NeighbourList | None, keep_x: bool):
+        """A new list within h + skin, and the pairs' geometry (dx, r, wall dx, wall r) when
+        the search made it on the way (the native backend), else None. ``keep_x``: keep the
+        positions of the search (to tell at the next step how far the particles moved:
+        whenever the node has a skin, even if this search has none)."""
+        if self.backend == "native":
+            return self._search_native(particles, boundary, skin, last, keep_x)
+        return self._search_pairs(particles, boundary, skin, last, keep_x), None
+
+    def _search_native(self, particles: Particles, boundary: Boundary | None, skin: float,
+                       last: NeighbourList | None, keep_x: bool):
+        """The native search: pairs, row offsets and geometry from one pass each for the fluid
+        and the walls (the walls' sorted side kept by the extension between steps)."""
+        x, radius = particles.x, particles.support + skin
+        try:
+            own = radius_rows_native(x, None, radius)
+            wall = None if boundary is None else radius_rows_native(x, boundary.x, radius)
+        except NativeUnavailableError as e:
+            raise NodeError(self.id, str(e), "backend") from None
+        except ValueError as e:  # positions the search cannot bin (coordinates too large)
+            raise NodeError(self.id, str(e)) from None
+        if wall is None:
+            wall = SearchRows(*self._no_walls(particles), *no_wall_geometry(x))
+        nl = self._list(particles, boundary, skin, last, keep_x,
+                        Rows.with_offsets(own.i, particles.n, own.offsets), own.j,
+                        Rows.with_offsets(wall.i, particles.n, wall.offsets), wall.j, None)
+        return nl, (own.dx, own.r, wall.dx, wall.r)
+
+    def _search_pairs(self, particles: Particles, boundary: Boundary | None, skin: float,
+                      last: NeighbourList | None, keep_x: bool) -> NeighbourList:
+        """The other backends: the pairs alone; the wall index of ``last`` serves again for
+        the same boundary and radius (cell_list)."""
+        x, radius = particles.x, particles.support + skin
+        params, backend = self.params, self.backend
         walls = None
         try:
             i, j = radius_pairs(x, None, radius, backend=backend,
@@ -154,16 +183,30 @@ class NeighbourSearch(Node):
                 bi, bj = radius_pairs(x, boundary.x, radius, backend=backend,
                                       max_neighbors=params.max_neighbors)
             else:
-                bi = bj = torch.zeros(0, dtype=torch.int64, device=particles.device)
+                bi, bj, _ = self._no_walls(particles)
         except NeighbourOverflowError as e:
             raise NodeError(self.id, str(e), "max_neighbors") from None
         except (ImportError, NativeUnavailableError) as e:
             raise NodeError(self.id, str(e), "backend") from None
         except ValueError as e:  # positions the search cannot bin (coordinates too large)
             raise NodeError(self.id, str(e)) from None
+        return self._list(particles, boundary, skin, last, keep_x, Rows(i, particles.n), j,
+                          Rows(bi, particles.n), bj, walls)
+
+    @staticmethod
+    def _no_walls(particles: Particles):
+        """The wall pairs of a search without a boundary: none (i, j, offsets)."""
+        empty = torch.zeros(0, dtype=torch.int64, device=particles.device)
+        return empty, empty, torch.zeros(particles.n + 1, dtype=torch.int64,
+                                         device=particles.device)
+
+    @staticmethod
+    def _list(particles: Particles, boundary: Boundary | None, skin: float,
+              last: NeighbourList | None, keep_x: bool, rows: Rows, j, wall_rows: Rows, bj,
+              walls) -> NeighbourList:
         return NeighbourList(
-            rows=Rows(i, particles.n), j=j, wall_rows=Rows(bi, particles.n), bj=bj,
-            reference_x=x.clone() if keep_x else None, ids=particles.ids,
+            rows=rows, j=j, wall_rows=wall_rows, bj=bj,
+            reference_x=particles.x.clone() if keep_x else None, ids=particles.ids,
             support=particles.support, skin=skin, boundary=boundary, walls=walls,
             builds=1 if last is None else last.builds + 1,
             reuses=0 if last is None else last.reuses)
@@ -197,16 +240,26 @@ def skin_to_use(skin: float, motion: float) -> float:
 
 
 def with_geometry(x: torch.Tensor, boundary: Boundary | None, rows: Rows, j, wall_rows: Rows, bj,
-                  radius: float, cutoff: float | None = None) -> Neighbours:
+                  radius: float, cutoff: float | None = None, found=None) -> Neighbours:
     """Neighbours with the pair geometry at positions ``x``. ``rows``, ``wall_rows``: the
     sorted receiving indices of the fluid and wall pairs; ``radius``: the kernel support;
-    ``cutoff`` (default ``radius``): the radius the pairs were searched with (a Verlet list)."""
-    dx, r = pair_geometry(x, rows.index, x, j)
-    if boundary is not None:
+    ``cutoff`` (default ``radius``): the radius the pairs were searched with (a Verlet list);
+    ``found``: (dx, r, wall dx, wall r) when the search made them at these positions (the
+    values :func:`pair_geometry` gives, so it is not run again)."""
+    if found is not None:
+        dx, r, bdx, br = found
+    elif boundary is not None:
+        dx, r = pair_geometry(x, rows.index, x, j)
         bdx, br = pair_geometry(x, wall_rows.index, boundary.x, bj, boundary.axes)
     else:
-        bdx = torch.zeros((0, 3), dtype=x.dtype, device=x.device)
-        br = torch.zeros(0, dtype=x.dtype, device=x.device)
+        dx, r = pair_geometry(x, rows.index, x, j)
+        bdx, br = no_wall_geometry(x)
     return Neighbours(rows=rows, j=j, wall_rows=wall_rows, bj=bj, radius=radius, dx=dx, r=r,
                       bdx=bdx, br=br, cutoff=radius if cutoff is None else cutoff, n=x.shape[0],
                       m=0 if boundary is None else boundary.x.shape[0])
+
+
+def no_wall_geometry(x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The geometry of no wall pairs: dx (0, 3) and r (0,)."""
+    return (torch.zeros((0, 3), dtype=x.dtype, device=x.device),
+            torch.zeros(0, dtype=x.dtype, device=x.device))

@@ -33,6 +33,17 @@ class Rows:
             raise ValueError(f"Rows: the index must be 1-D int64, got {self.index.dtype} of "
                              f"shape {tuple(self.index.shape)}")
 
+    @classmethod
+    def with_offsets(cls, index: torch.Tensor, n: int, offsets: torch.Tensor) -> "Rows":
+        """Rows whose offsets are already known (the native search makes them as it writes the
+        pairs): the same value as computing them, without the pass over the index."""
+        if offsets.shape != (n + 1,) or offsets.dtype != torch.int64:
+            raise ValueError(f"Rows: offsets must be ({n + 1},) int64, got {offsets.dtype} of "
+                             f"shape {tuple(offsets.shape)}")
+        rows = cls(index, n)
+        rows.__dict__["offsets"] = offsets      # what the cached property would compute
+        return rows
+
     @cached_property
     def offsets(self) -> torch.Tensor:
         """(n + 1,) start of each row's run; ``offsets[n]`` is P. On the CPU one native pass

@@ -203,6 +203,29 @@ def test_degenerate_sets():
         both_widths(x[:50], x, r)
 
 
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_rows_and_geometry_of_the_search_are_those_computed_after_it(dtype):
+    """radius_rows_native's offsets are the pairs' run offsets, its dx and r pair_geometry's
+    values bit for bit, for self and cross searches, both index widths, sets with no pairs."""
+    from sphgraph.nodes.pairs import pair_geometry
+    from sphgraph.nodes.rows import Rows
+    x = random_points(3000, 31, scale=2.0).to(dtype)
+    walls = random_points(800, 32, scale=2.5, offset=-0.2).to(dtype)
+    one, e = x[:1], x[:0]
+    cases = [(x, None, 0.2), (x, walls, 0.2), (x[:40], x, 0.3), (one, None, 0.2), (e, walls, 0.2),
+             (x, e, 0.2), (x + 100.0, walls, 0.2)]
+    for q, s, r in cases:
+        for wide in (False, True):
+            found = native.radius_rows_native(q, s, r, wide_index=wide)
+            i, j = radius_pairs_native(q, s, r)
+            assert torch.equal(found.i, i) and torch.equal(found.j, j)
+            assert torch.equal(found.offsets, Rows(i, q.shape[0]).offsets)
+            dx, dist = pair_geometry(q, i, q if s is None else s, j)
+            assert found.dx.shape == dx.shape and found.dx.dtype == dtype
+            assert torch.equal(found.dx, dx) and torch.equal(found.r, dist)
+            assert native.radius_rows_native(q, s, r, geometry=False).dx is None
+
+
 def test_independent_of_threads_and_input_layout():
     x = random_points(5000, 21, scale=5.0)
     threads = torch.get_num_threads()
@@ -290,8 +313,10 @@ def test_dam_break_step_same_pairs_as_cell_list():
         got = {k: node.run(ctx(), p, b)["neighbours"] for k, node in nodes.items()}
         a, c = got["native"], got["cell_list"]
         assert a.i.numel() > 10 * p.n and a.bi.numel() > 0
-        for f in ("i", "j", "bi", "bj"):
-            assert torch.equal(getattr(a, f), getattr(c, f)), f
+        for f in ("i", "j", "bi", "bj", "dx", "r", "bdx", "br"):    # the search's own geometry
+            assert torch.equal(getattr(a, f), getattr(c, f)), f       # is pair_geometry's
+        for rows in ("rows", "wall_rows"):
+            assert torch.equal(getattr(a, rows).offsets, getattr(c, rows).offsets), rows
         x = x + (torch.rand(x.shape, generator=g) - 0.5) * 0.004
         p = replace(p, x=x)
 

@@ -23,12 +23,15 @@ the reason in one line.
 """
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import torch
 
 from sphgraph.nodes.native_build import NEIGHBOUR_SEARCH
 from sphgraph.nodes.search.contract import check_finite, check_inputs, empty_pairs
 
-__all__ = ["NativeUnavailableError", "native_available", "radius_pairs_native"]
+__all__ = ["NativeUnavailableError", "SearchRows", "native_available", "radius_pairs_native",
+           "radius_rows_native"]
 
 EXTENSION = NEIGHBOUR_SEARCH      # the compiled native_cell_list.cpp (nodes.native_build)
 
@@ -69,6 +72,29 @@ def radius_pairs_native(query: torch.Tensor, source: torch.Tensor | None, radius
     ``wide_index`` (a test knob): int64 indices inside (True) or int32 (False, only valid below
     NARROW_MAX points); None picks int32 whenever it fits. Both give the same pairs.
     """
+    found = radius_rows_native(query, source, radius, geometry=False, wide_index=wide_index)
+    return found.i, found.j
+
+
+@dataclass(frozen=True)
+class SearchRows:
+    """What :func:`radius_rows_native` finds: the pairs ``i``, ``j`` (sorted by i, then j), the
+    run offsets of i (``offsets[k]`` .. ``offsets[k + 1]``: query k's pairs; (N + 1,) int64),
+    and with ``geometry`` the pairs' ``dx`` (P, 3), a view of (3, P) rows, and ``r`` (P,): the
+    values of ``nodes.pairs.pair_geometry`` bit for bit; else None."""
+
+    i: torch.Tensor
+    j: torch.Tensor
+    offsets: torch.Tensor
+    dx: torch.Tensor | None
+    r: torch.Tensor | None
+
+
+def radius_rows_native(query: torch.Tensor, source: torch.Tensor | None, radius: float, *,
+                       geometry: bool = True, wide_index: bool | None = None) -> SearchRows:
+    """The pairs of :func:`radius_pairs_native` with their row offsets and (``geometry``) their
+    geometry at these positions, made in the search's own output pass: the neighbour node
+    needs all three, and one pass over the pairs instead of three saves the memory traffic."""
     r = check_inputs(query, source, radius, check_finite_positions=False)   # finiteness: in C++
     if query.device.type != "cpu":
         raise NativeUnavailableError(f"neighbour search: the native backend runs on the CPU only "
@@ -85,11 +111,12 @@ def radius_pairs_native(query: torch.Tensor, source: torch.Tensor | None, radius
         if not wide_index and wide:
             raise ValueError(f"native cell list: more than {NARROW_MAX} points need wide_index")
         wide = bool(wide_index)
-    i, j, status = ext.radius_pairs(q, s, self_search, r, wide)
+    i, j, status, offsets, dxt, dist = ext.radius_rows(q, s, self_search, r, wide, True,
+                                                       geometry)
     if status:
         name, x = ("query", query) if status == 1 else ("source", source)
         check_finite(name, x)
         raise AssertionError("native cell list reported non-finite positions")   # unreachable
     if i.numel() == 0:
-        return empty_pairs(query.device)
-    return i, j
+        i, j = empty_pairs(query.device)
+    return SearchRows(i, j, offsets, dxt.t() if geometry else None, dist if geometry else None)

@@ -345,17 +345,26 @@ void keep_sources(const at::Tensor& t, double r,
                   t.numel(), t._version(), r, std::move(sources)});
 }
 
+// What a search returns: the pairs (i, j) and a status (0 ok, 1 non-finite query, 2
+// non-finite source); with rows, also the run offsets of i (nq + 1: query k's pairs are
+// offsets[k] .. offsets[k + 1] - 1), and with geometry the pair geometry at these positions,
+// dx = q[i] - s[j] as (3, P) rows and r = sqrt((dx*dx + dy*dy) + dz*dz), the arithmetic of
+// nodes/native_pairs.cpp's geometry (both built without fused multiply-adds), bit for bit.
+using SearchOut = std::tuple<at::Tensor, at::Tensor, int64_t, at::Tensor, at::Tensor, at::Tensor>;
+
 template <typename scalar_t, typename index_t>
-std::tuple<at::Tensor, at::Tensor, int64_t> search(const at::Tensor& query_t,
-                                                   const at::Tensor& source_t, bool self_search,
-                                                   double r) {
+SearchOut search(const at::Tensor& query_t, const at::Tensor& source_t, bool self_search,
+                 double r, bool rows, bool geometry) {
   const scalar_t* q = query_t.data_ptr<scalar_t>();
   const scalar_t* s = self_search ? q : source_t.data_ptr<scalar_t>();
   const int64_t nq = query_t.size(0);
   const int64_t ns = self_search ? nq : source_t.size(0);
   auto opts = at::TensorOptions().dtype(at::kLong);
   auto empty = [&](int64_t status) {
-    return std::make_tuple(at::empty({0}, opts), at::empty({0}, opts), status);
+    return std::make_tuple(at::empty({0}, opts), at::empty({0}, opts), status,
+                           rows ? at::zeros({nq + 1}, opts) : at::empty({0}, opts),
+                           at::empty({3, 0}, query_t.options()),
+                           at::empty({0}, query_t.options()));
   };
   // finiteness first (status 1: query, 2: source), as the other backends validate before
   // looking at sizes
@@ -507,14 +516,21 @@ std::tuple<at::Tensor, at::Tensor, int64_t> search(const at::Tensor& query_t,
     hits[b].assign(out.begin(), out.begin() + used);
   });
 
-  // offsets by query index, then the int64 output
-  std::vector<int64_t> offset(nq + 1, 0);
+  // offsets by query index, then the int64 output (and the geometry, in the same pass)
+  at::Tensor out_offsets = at::zeros({nq + 1}, opts);
+  int64_t* offset = out_offsets.data_ptr<int64_t>();
   for (int64_t p = 0; p < nrun; ++p) offset[static_cast<int64_t>(qorder[p]) + 1] = counts[p];
   for (int64_t k = 0; k < nq; ++k) offset[k + 1] += offset[k];
   const int64_t total = offset[nq];
   at::Tensor out_i = empty_int64(total), out_j = empty_int64(total);
   int64_t* oi = out_i.data_ptr<int64_t>();
   int64_t* oj = out_j.data_ptr<int64_t>();
+  at::Tensor out_dx = at::empty({3, geometry ? total : 0}, query_t.options());
+  at::Tensor out_r = at::empty({geometry ? total : 0}, query_t.options());
+  scalar_t* d0 = out_dx.data_ptr<scalar_t>();
+  scalar_t* d1 = d0 + (geometry ? total : 0);
+  scalar_t* d2 = d1 + (geometry ? total : 0);
+  scalar_t* rr = out_r.data_ptr<scalar_t>();
   parallel_blocks(nblocks, [&](int64_t b) {
     std::vector<index_t>& h = hits[b];
     size_t k = 0;
@@ -522,25 +538,33 @@ std::tuple<at::Tensor, at::Tensor, int64_t> search(const at::Tensor& query_t,
     for (int64_t p = b * BLOCK; p < p_end; ++p) {
       const int64_t i = qorder[p];
       int64_t at = offset[i];
+      const scalar_t* u = q + 3 * i;
       for (index_t c = 0; c < counts[p]; ++c, ++at, ++k) {
         oi[at] = i;
         oj[at] = h[k];
+        if (geometry) {
+          const scalar_t* w = s + 3 * static_cast<int64_t>(h[k]);
+          const scalar_t x = u[0] - w[0], y = u[1] - w[1], z = u[2] - w[2];
+          d0[at] = x; d1[at] = y; d2[at] = z;
+          rr[at] = std::sqrt(x * x + y * y + z * z);
+        }
       }
     }
     std::vector<index_t>().swap(h);
   });
-  return std::make_tuple(out_i, out_j, int64_t(0));
+  return std::make_tuple(out_i, out_j, int64_t(0), rows ? out_offsets : at::empty({0}, opts),
+                         out_dx, out_r);
 }
 
 }  // namespace
 
 // Pairs of query (N, 3) against source (M, 3), or query against itself when self_search.
 // Both contiguous float32 or float64 CPU tensors; r finite and > 0 (validated in Python).
-// Returns (i, j, status): status 0 ok, 1 non-finite query, 2 non-finite source (then empty).
-std::tuple<at::Tensor, at::Tensor, int64_t> radius_pairs(const at::Tensor& query,
-                                                         const at::Tensor& source,
-                                                         bool self_search, double r,
-                                                         bool wide_index) {
+// Returns (i, j, status, offsets, dx, r): status 0 ok, 1 non-finite query, 2 non-finite source
+// (then empty); offsets (N + 1) when rows, else empty; dx (3, P) and r (P) when geometry, else
+// empty (SearchOut above).
+SearchOut radius_rows(const at::Tensor& query, const at::Tensor& source, bool self_search,
+                      double r, bool wide_index, bool rows, bool geometry) {
   TORCH_CHECK(query.device().is_cpu() && query.is_contiguous() && query.dim() == 2 &&
                   query.size(1) == 3, "native cell list: query must be a contiguous CPU (n, 3) tensor");
   if (!self_search) {
@@ -549,14 +573,25 @@ std::tuple<at::Tensor, at::Tensor, int64_t> radius_pairs(const at::Tensor& query
                 "native cell list: source must be a contiguous CPU (m, 3) tensor of query's dtype");
   }
   if (query.scalar_type() == at::kFloat) {
-    return wide_index ? search<float, int64_t>(query, source, self_search, r)
-                      : search<float, int32_t>(query, source, self_search, r);
+    return wide_index ? search<float, int64_t>(query, source, self_search, r, rows, geometry)
+                      : search<float, int32_t>(query, source, self_search, r, rows, geometry);
   }
   TORCH_CHECK(query.scalar_type() == at::kDouble, "native cell list: float32 or float64 only");
-  return wide_index ? search<double, int64_t>(query, source, self_search, r)
-                    : search<double, int32_t>(query, source, self_search, r);
+  return wide_index ? search<double, int64_t>(query, source, self_search, r, rows, geometry)
+                    : search<double, int32_t>(query, source, self_search, r, rows, geometry);
+}
+
+// The pairs alone: (i, j, status).
+std::tuple<at::Tensor, at::Tensor, int64_t> radius_pairs(const at::Tensor& query,
+                                                         const at::Tensor& source,
+                                                         bool self_search, double r,
+                                                         bool wide_index) {
+  auto out = radius_rows(query, source, self_search, r, wide_index, false, false);
+  return std::make_tuple(std::get<0>(out), std::get<1>(out), std::get<2>(out));
 }
 
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("radius_pairs", &radius_pairs, "exact fixed-radius pairs, native cell list");
+  m.def("radius_rows", &radius_rows, "the pairs with their row offsets and, optionally, their "
+        "geometry");
 }
