@@ -6,7 +6,8 @@ Backends (``nodes.search``): ``auto`` (the default: ``native`` on the CPU when i
 device), ``native`` (the same idea in C++ / OpenMP, CPU only, compiled once at first use, 3x
 faster than cell_list at 100k points; the walls are searched with ``radius_pairs`` against the
 static samples; it also returns the pairs' row offsets and their geometry, dx and r, made in
-its output pass, the values ``pair_geometry`` gives: 1-2.5 % of a step, docs/benchmarks.md),
+its output pass, the values ``pair_geometry``'s native kernel gives: 1-2.5 % of a step,
+docs/benchmarks.md),
 ``cluster`` (torch-cluster's radius search; on CUDA it is brute force and it truncates at
 ``max_neighbors``, which here is an error, never silent), ``brute``.
 
@@ -61,7 +62,7 @@ from pydantic import Field
 
 from sphgraph.graph import Node, NodeParams, Port
 from sphgraph.nodes.errors import NodeError
-from sphgraph.nodes.pairs import pair_geometry
+from sphgraph.nodes.pairs import native_on, pair_geometry
 from sphgraph.nodes.rows import Rows
 from sphgraph.nodes.search import NeighbourOverflowError, auto_backend, build_index, query_index, \
     radius_pairs
@@ -150,21 +151,27 @@ class NeighbourSearch(Node):
     def _search_native(self, particles: Particles, boundary: Boundary | None, skin: float,
                        last: NeighbourList | None, keep_x: bool):
         """The native search: pairs, row offsets and geometry from one pass each for the fluid
-        and the walls (the walls' sorted side kept by the extension between steps)."""
+        and the walls (the walls' sorted side kept by the extension between steps). With the
+        native kernels off (``SPHGRAPH_NATIVE=0``, ``SPHGRAPH_COMPILE``) the geometry is left
+        to ``pair_geometry``'s torch path, as every other pair quantity then is."""
         x, radius = particles.x, particles.support + skin
+        geometry = native_on()
         try:
-            own = radius_rows_native(x, None, radius)
-            wall = None if boundary is None else radius_rows_native(x, boundary.x, radius)
+            own = radius_rows_native(x, None, radius, geometry=geometry)
+            wall = None if boundary is None else radius_rows_native(x, boundary.x, radius,
+                                                                     geometry=geometry)
         except NativeUnavailableError as e:
             raise NodeError(self.id, str(e), "backend") from None
         except ValueError as e:  # positions the search cannot bin (coordinates too large)
             raise NodeError(self.id, str(e)) from None
         if wall is None:
-            wall = SearchRows(*self._no_walls(particles), *no_wall_geometry(x))
+            none = torch.zeros(0, dtype=torch.int64, device=x.device)
+            wall = SearchRows(none, none, torch.zeros(particles.n + 1, dtype=torch.int64,
+                                                      device=x.device), *no_wall_geometry(x))
         nl = self._list(particles, boundary, skin, last, keep_x,
                         Rows.with_offsets(own.i, particles.n, own.offsets), own.j,
                         Rows.with_offsets(wall.i, particles.n, wall.offsets), wall.j, None)
-        return nl, (own.dx, own.r, wall.dx, wall.r)
+        return nl, ((own.dx, own.r, wall.dx, wall.r) if geometry else None)
 
     def _search_pairs(self, particles: Particles, boundary: Boundary | None, skin: float,
                       last: NeighbourList | None, keep_x: bool) -> NeighbourList:
@@ -183,7 +190,7 @@ class NeighbourSearch(Node):
                 bi, bj = radius_pairs(x, boundary.x, radius, backend=backend,
                                       max_neighbors=params.max_neighbors)
             else:
-                bi, bj, _ = self._no_walls(particles)
+                bi = bj = torch.zeros(0, dtype=torch.int64, device=particles.device)
         except NeighbourOverflowError as e:
             raise NodeError(self.id, str(e), "max_neighbors") from None
         except (ImportError, NativeUnavailableError) as e:
@@ -192,13 +199,6 @@ class NeighbourSearch(Node):
             raise NodeError(self.id, str(e)) from None
         return self._list(particles, boundary, skin, last, keep_x, Rows(i, particles.n), j,
                           Rows(bi, particles.n), bj, walls)
-
-    @staticmethod
-    def _no_walls(particles: Particles):
-        """The wall pairs of a search without a boundary: none (i, j, offsets)."""
-        empty = torch.zeros(0, dtype=torch.int64, device=particles.device)
-        return empty, empty, torch.zeros(particles.n + 1, dtype=torch.int64,
-                                         device=particles.device)
 
     @staticmethod
     def _list(particles: Particles, boundary: Boundary | None, skin: float,
@@ -248,6 +248,10 @@ def with_geometry(x: torch.Tensor, boundary: Boundary | None, rows: Rows, j, wal
     values :func:`pair_geometry` gives, so it is not run again)."""
     if found is not None:
         dx, r, bdx, br = found
+        if r.shape != rows.index.shape or br.shape != wall_rows.index.shape:
+            raise ValueError(f"with_geometry: the geometry given is of {r.numel()} and "
+                             f"{br.numel()} pairs, the rows of {rows.index.numel()} and "
+                             f"{wall_rows.index.numel()}")
     elif boundary is not None:
         dx, r = pair_geometry(x, rows.index, x, j)
         bdx, br = pair_geometry(x, wall_rows.index, boundary.x, bj, boundary.axes)

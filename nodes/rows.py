@@ -37,9 +37,14 @@ class Rows:
     def with_offsets(cls, index: torch.Tensor, n: int, offsets: torch.Tensor) -> "Rows":
         """Rows whose offsets are already known (the native search makes them as it writes the
         pairs): the same value as computing them, without the pass over the index."""
-        if offsets.shape != (n + 1,) or offsets.dtype != torch.int64:
-            raise ValueError(f"Rows: offsets must be ({n + 1},) int64, got {offsets.dtype} of "
-                             f"shape {tuple(offsets.shape)}")
+        if offsets.shape != (n + 1,) or offsets.dtype != torch.int64 \
+                or offsets.device != index.device:
+            raise ValueError(f"Rows: offsets must be ({n + 1},) int64 on {index.device}, got "
+                             f"{offsets.dtype} of shape {tuple(offsets.shape)} on "
+                             f"{offsets.device}")
+        if offsets.device.type == "cpu" and int(offsets[-1]) != index.numel():
+            raise ValueError(f"Rows: offsets end at {int(offsets[-1])}, the index holds "
+                             f"{index.numel()} pairs")
         rows = cls(index, n)
         rows.__dict__["offsets"] = offsets      # what the cached property would compute
         return rows

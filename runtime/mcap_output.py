@@ -110,17 +110,24 @@ def _sanitize(obj: Any) -> Any:
     return obj
 
 
+_ORJSON_OPTIONS = (orjson.OPT_NON_STR_KEYS | orjson.OPT_PASSTHROUGH_DATACLASS
+                   | orjson.OPT_PASSTHROUGH_DATETIME)
+
+
 def encode_json(message: Mapping[str, Any]) -> bytes:
     """Compact UTF-8 JSON; NaN/Inf become ``null`` so the file stays valid JSON.
 
     Encoded by orjson (a keyframe's or a scene update's thousands of floats: 8-10x faster
     than the standard library, the floats written in their shortest round-trip form, so
-    they read back the same); the standard library for what orjson refuses (integers
-    beyond 64 bits)."""
+    they read back the same). Dataclasses and datetimes go to the same hook as before, which
+    refuses them (a node's state dumped into a message by mistake is an error, not a file
+    full of tensors); what orjson refuses (integers beyond 64 bits, nesting deeper than 254,
+    invalid UTF-8, types neither knows) goes to the standard library, which encodes it or
+    says what it is."""
     try:
-        return orjson.dumps(message, default=_json_default, option=orjson.OPT_NON_STR_KEYS)
+        return orjson.dumps(message, default=_json_default, option=_ORJSON_OPTIONS)
     except orjson.JSONEncodeError:
-        pass    # an integer beyond 64 bits, or a type neither encodes: the fallback says which
+        pass
     text = json.dumps(_sanitize(message), separators=(",", ":"), allow_nan=False,
                       default=_json_default)
     return text.encode("utf-8")

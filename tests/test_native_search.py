@@ -321,6 +321,21 @@ def test_dam_break_step_same_pairs_as_cell_list():
         p = replace(p, x=x)
 
 
+def test_with_the_native_kernels_off_the_geometry_is_the_torch_paths(monkeypatch):
+    """SPHGRAPH_NATIVE=0 keeps every pair quantity on the torch path, the geometry of a native
+    search included: the node's dx and r are pair_geometry's torch values."""
+    from sphgraph.nodes.pairs import pair_geometry
+    p = fluid_box((0.0, 0.0, 0.0), (0.1, 0.1, 0.05), 0.01, velocity=(0.6, -0.2, 0.1), jitter=0.1)
+    b = tank(p, (0.0, 0.0, 0.0), (0.6, 0.4, 0.05))
+    monkeypatch.setenv("SPHGRAPH_NATIVE", "0")
+    node = NeighbourSearch("nb", NeighbourSearch.Params(backend="native", skin=0.0))
+    nb = node.run(ctx(), p, b)["neighbours"]
+    dx, r = pair_geometry(p.x, nb.i, p.x, nb.j)
+    bdx, br = pair_geometry(p.x, nb.bi, b.x, nb.bj, b.axes)
+    for got, want in ((nb.dx, dx), (nb.r, r), (nb.bdx, bdx), (nb.br, br)):
+        assert torch.equal(got, want)
+
+
 def test_bench_row():
     from sphgraph.runtime.bench.neighbours import bench_size
     rows = bench_size(3000, ("cell_list", "native"), torch.device("cpu"), 1, 0, 128)

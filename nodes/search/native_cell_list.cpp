@@ -25,7 +25,8 @@
 // its hits (original source indices) query by query and sorts each query's short list (by rank,
 // branch-free), so a query's neighbours come out in increasing j. Blocks are fixed, so the result
 // does not depend on the threads. Then one parallel pass writes the int64 output at each query's
-// offset (prefix sum of the counts), on transparent huge pages where the OS offers them.
+// offset (prefix sum of the counts), on transparent huge pages where the OS offers them, and
+// (radius_rows) the pairs' geometry beside it; the offsets are returned too.
 //
 // A cross search skips queries farther than r' (plus two cells) from the sources' bounding box
 // along some axis: any position, however far or large, is safe. Its sources' side (grid, sorted
