@@ -246,19 +246,21 @@ def format_table(report: dict) -> str:
     lines += [row(d, r) for d, r in report["runs"].items()]
     lines += [row(f"oracle h={k} s_LR", o) for k, o in report["oracle"].items()]
     lines.append(row("preview re-run", {"distance": report["preview_rerun_distance"]}))
+    def verdict(name: str, ratio: float, reading: str) -> str:
+        """One reading of the criterion: what the re-run measures, and whether it holds."""
+        holds = ratio >= DIVERGES
+        return (f"uncontrolled HR / {name}: {ratio:.1f}x ({'>=' if holds else 'under'} "
+                f"{DIVERGES:g}x: {'diverges with resolution' if holds else 'does not diverge'} "
+                f"against {reading})")
     ratio = report.get("uncontrolled_over_rerun")
     if ratio is not None:
-        lines.append(f"uncontrolled HR / preview re-run: {ratio:.1f}x ("
-                     f"{'diverges with resolution' if ratio >= DIVERGES else 'does not diverge'}"
-                     f": >= {DIVERGES:g}x)")
+        lines.append(verdict("preview re-run", ratio, "its sensitivity to the step sequence"))
     if report.get("preview_jitter_distance") is not None:
         lines.append(row(f"preview jitter {report['preview_jitter']:g}",
                          {"distance": report["preview_jitter_distance"]}))
         jr = report.get("uncontrolled_over_jitter")
         if jr is not None:
-            lines.append(f"uncontrolled HR / jittered preview: {jr:.1f}x ("
-                         f"{'diverges with resolution' if jr >= DIVERGES else 'does not diverge'}"
-                         f": >= {DIVERGES:g}x)")
+            lines.append(verdict("jittered preview", jr, "its sensitivity to rounding, the re-run noise"))
     return "\n".join(lines)
 
 
