@@ -271,6 +271,30 @@ def test_message_values_are_json_friendly(tmp_path):
     assert msg == {"np": 1.5, "arr": [0, 1, 2], "t": [1.0, 2.0], "nan": None, "inf": [None]}
 
 
+def test_json_encoding_reads_back_every_float_and_refuses_what_it_refused():
+    """The messages' JSON (orjson): floats read back exactly (float32 values widened, tiny and
+    huge ones), integers beyond 64 bits through the fallback, and objects that are no JSON
+    value (a dataclass, a datetime, a plain object) a TypeError, as with the standard library."""
+    import dataclasses
+    import datetime
+    import json
+    from sphgraph.runtime.mcap_output import encode_json
+    values = torch.randn(500, dtype=torch.float64) * 10.0 ** torch.randint(-30, 30, (500,))
+    floats = values.tolist() + torch.randn(50).tolist() + [5e-324, 1.7976931348623157e308, -0.0]
+    msg = {"f": floats, "big": 2 ** 70, "k": {3: "x"}}
+    back = json.loads(encode_json(msg))
+    assert back["f"] == floats and back["big"] == 2 ** 70 and back["k"] == {"3": "x"}
+    assert math.copysign(1.0, back["f"][-1]) == -1.0
+
+    @dataclasses.dataclass
+    class State:
+        x: int
+
+    for bad in (State(1), datetime.datetime(2026, 12, 24), object()):
+        with pytest.raises(TypeError, match="not JSON serialisable"):
+            encode_json({"v": bad})
+
+
 def test_metadata_must_be_strings(tmp_path):
     with pytest.raises(TypeError):
         McapOutput(tmp_path, {"seed": 3})
