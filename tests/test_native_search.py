@@ -91,6 +91,57 @@ def test_the_sources_of_a_cross_search_are_kept_only_while_unchanged():
         radius_pairs_native(q, s, 0.06)
 
 
+def box_walls(spacing, layers, lo=(0.0, 0.0, 0.0), hi=(1.0, 0.6, 0.5)):
+    """Wall samples of a closed box: ``layers`` lattice layers outside each face (a tank's)."""
+    axes = [torch.arange(a - layers * spacing, b + (layers + 0.5) * spacing, spacing)
+            for a, b in zip(lo, hi)]
+    g = torch.stack(torch.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
+    inside = ((g > torch.tensor(lo) - 0.5 * spacing) & (g < torch.tensor(hi) + 0.5 * spacing))
+    return g[~inside.all(-1)].float()
+
+
+@pytest.mark.parametrize("spacing", [0.05, 0.012])        # 1 536 and 70 000+ wall samples
+def test_a_cross_search_skips_only_the_queries_no_source_reaches(spacing):
+    """Against a tank's walls most queries have no source in reach and are left out unscanned
+    (Sources::reachable); those near a wall, inside it, at its cells' faces or outside the
+    grid are scanned: every pair is still the brute force's. Both sides of CACHED_SOURCES
+    (queries in index order, or sorted by cell)."""
+    walls = box_walls(spacing, 3)
+    r = 2.0 * spacing
+    g = torch.Generator().manual_seed(8)
+    inside = torch.rand(3000, 3, generator=g) * torch.tensor([1.0, 0.6, 0.5])
+    gaps = torch.tensor([0.0, 0.5, 0.99, 1.0, 1.01, 1.5, 2.5]) * r     # from each face
+    near = []
+    for axis in range(3):
+        for gap in gaps.tolist():
+            p = torch.rand(30, 3, generator=g) * torch.tensor([1.0, 0.6, 0.5])
+            p[:, axis] = gap
+            near.append(p.clone())
+            p[:, axis] = torch.tensor([1.0, 0.6, 0.5])[axis] - gap
+            near.append(p)
+    outside = torch.rand(200, 3, generator=g) * 3.0 - 1.0              # beyond the walls too
+    q = torch.cat([inside, *near, outside])
+    want = both_widths(q, walls, r)
+    assert 0 < torch.unique(want[0]).numel() < q.shape[0] // 2      # most queries reach none
+    if spacing < 0.02:
+        assert walls.shape[0] > 1 << 16
+
+
+def test_a_query_whose_one_source_is_a_whole_radius_along_the_major_axis_is_scanned():
+    """The pruning's reach along the major axis: isolated sources in a long box (x major) and
+    queries just inside and outside the radius from each, along x and off it; the one pair
+    of such a query may sit D + 1 cells away along x, and must not be lost."""
+    g = torch.Generator().manual_seed(9)
+    s = torch.rand(400, 3, generator=g, dtype=torch.float64) * torch.tensor([40.0, 4.0, 4.0])
+    r = 0.4
+    dirs = torch.tensor([[1.0, 0, 0], [-1.0, 0, 0], [0.8, 0.6, 0], [-0.8, 0, 0.6]],
+                        dtype=torch.float64)
+    scales = torch.tensor([1 - 1e-4, 1 - 1e-5, 1 - 1e-6, 1 + 1e-5], dtype=torch.float64)
+    q = (s[:, None, None, :] + r * scales[None, :, None, None] * dirs[None, None]).reshape(-1, 3)
+    want = both_widths(q.float(), s.float(), r)
+    assert want[0].numel() > 0
+
+
 def test_clustered_points():
     g = torch.Generator().manual_seed(3)
     centres = torch.rand(6, 3, generator=g) * 8.0

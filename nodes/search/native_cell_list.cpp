@@ -21,9 +21,12 @@
 // sorted array (the half-widths come from a small table over g in steps of 1/Q column, rounded
 // towards more cells). Every bound is conservative (cells only prune) and the exact test
 // decides, LANES candidates at a time with the tail masked (no data-dependent branch per
-// candidate). Queries are taken in cell order (locality), in blocks of BLOCK; each block collects
-// its hits (original source indices) query by query and sorts each query's short list (by rank,
-// branch-free), so a query's neighbours come out in increasing j. Blocks are fixed, so the result
+// candidate). Queries are taken in cell order (locality), in blocks of BLOCK: a cross search
+// leaves out the queries no source can reach (the sources' occupied cells dilated by a scan's
+// reach, Sources::reachable) and, against few sources (held in the cache whatever the order),
+// takes the rest in index order. Each block collects its hits (original source indices) query
+// by query and sorts each query's short list (by rank, branch-free), so a query's neighbours
+// come out in increasing j. Blocks are fixed, so the result
 // does not depend on the threads. Then one parallel pass writes the int64 output at each query's
 // offset (prefix sum of the counts), on transparent huge pages where the OS offers them, and
 // (radius_rows) the pairs' geometry beside it; the offsets are returned too.
@@ -68,6 +71,11 @@ constexpr size_t RANK_SORT_MAX = 64;  // longer lists of hits: std::sort
 constexpr double SLACK = 1.0 / 64; // cells added to each end of a major-axis range
 constexpr int Q = 32;              // gaps to a column are tabulated in steps of 1/Q column
 constexpr double FLOOR_OFF = 64.0; // > reach + 2 + w: makes the floor a truncation
+// a cross search with at most this many sources (their sorted arrays a few hundred KiB, held
+// in the cache whatever the order) takes too few queries for a counting sort in index order:
+// sorting them costs more than their locality gains (measured: a boundary's 31 592 wall
+// samples against 20 026 fluid queries, 0.96 -> 0.67 ms)
+constexpr int64_t CACHED_SOURCES = 1 << 16;
 
 // Radius deciding which cells to scan: above r by more than any rounding can move a pair (a
 // pair accepted by the float test is at most a few eps of the dtype beyond r; float64 cell
@@ -201,8 +209,12 @@ struct Sources {
   std::vector<index_t> order;             // sorted position -> source index
   std::vector<scalar_t> sx, sy, sz;
   std::vector<index_t> sj;
+  // cross searches, dense grids: reachable[c] is 0 when no source lies in a cell a query in
+  // cell c scans (the cells within one column of it across, D + 1 cells along the major
+  // axis), so such a query is skipped without scanning; empty: no pruning
+  std::vector<uint8_t> reachable;
 
-  Sources(const scalar_t* s, int64_t ns, double r) {
+  Sources(const scalar_t* s, int64_t ns, double r, bool cross) {
     // bounds of the sources (float64)
     double lo[3], hi[3];
     for (int a = 0; a < 3; ++a) {
@@ -279,6 +291,7 @@ struct Sources {
       }
       table.start.push_back(static_cast<index_t>(ns));
     }
+    if (cross && g.dense) build_reachable();
     // sorted source coordinates, one array per axis
     // (padded by LANES zeros for the masked tail of a range), and the source index of each
     sx.assign(ns + LANES, 0);
@@ -293,6 +306,46 @@ struct Sources {
       sz[k] = p[2];
       sj[k] = order[k];
     }
+  }
+
+  // reachable: the occupied cells dilated by the reach of a query's scan, one axis at a time
+  // (a running count over a window along each row), so it costs a few passes over the cells
+  void build_reachable() {
+    const int64_t nx = g.n[g.mj], ny = g.n[g.ay], nz = g.n[g.az];
+    const int64_t ncells = nx * ny * nz;
+    std::vector<uint8_t> a(ncells), b(ncells);
+    for (int64_t c = 0; c < ncells; ++c) a[c] = table.start[c + 1] > table.start[c];
+    // along the major axis: +-(D + 1) cells (a query's range is within floor(ux) +- (D + 1);
+    // a pair within r' is at most D cells away, so one cell of margin)
+    const int64_t wx = static_cast<int64_t>(g.reach[g.mj]) + 1;
+    auto dilate = [](const uint8_t* in, uint8_t* out, int64_t n, int64_t stride, int64_t w) {
+      int64_t count = 0;                  // occupied cells in [k - w, k + w]
+      for (int64_t k = 0; k < std::min(n, w); ++k) count += in[k * stride];
+      for (int64_t k = 0; k < n; ++k) {
+        if (k + w < n) count += in[(k + w) * stride];
+        if (k - w - 1 >= 0) count -= in[(k - w - 1) * stride];
+        out[k * stride] = count > 0;
+      }
+    };
+    for (int64_t zy = 0; zy < nz * ny; ++zy) dilate(&a[zy * nx], &b[zy * nx], nx, 1, wx);
+    for (int64_t z = 0; z < nz; ++z)              // across: +-K columns along y, then z
+      for (int64_t x = 0; x < nx; ++x) dilate(&b[z * ny * nx + x], &a[z * ny * nx + x], ny, nx, K);
+    for (int64_t yx = 0; yx < ny * nx; ++yx) dilate(&a[yx], &b[yx], nz, ny * nx, K);
+    reachable = std::move(b);
+  }
+
+  // false only when a query at p certainly finds no source (reachable says so for its cell);
+  // a query outside the grid is scanned as before
+  bool may_reach(const scalar_t* p) const {
+    if (reachable.empty()) return true;
+    int64_t c[3];
+    const int axes[3] = {g.az, g.ay, g.mj};
+    for (int k = 0; k < 3; ++k) {
+      const double u = std::floor(g.coord(static_cast<double>(p[axes[k]]), axes[k]));
+      if (!(u >= 0.0 && u < static_cast<double>(g.n[axes[k]]))) return true;
+      c[k] = static_cast<int64_t>(u);
+    }
+    return reachable[(c[0] * g.n[g.ay] + c[1]) * g.n[g.mj] + c[2]] != 0;
   }
 };
 
@@ -375,7 +428,7 @@ SearchOut search(const at::Tensor& query_t, const at::Tensor& source_t, bool sel
   if (!src && !self_search && count_nonfinite(s, ns)) return empty(2);
   if (nq == 0 || ns == 0) return empty(0);
   if (!src) {
-    src = std::make_shared<const Sources<scalar_t, index_t>>(s, ns, r);
+    src = std::make_shared<const Sources<scalar_t, index_t>>(s, ns, r, !self_search);
     if (!self_search) keep_sources<scalar_t, index_t>(source_t, r, src);
   }
   const Grid& g = src->g;
@@ -393,15 +446,22 @@ SearchOut search(const at::Tensor& query_t, const at::Tensor& source_t, bool sel
   if (self_search) {
     qorder = order;
   } else {
-    std::vector<index_t> kept;
-    kept.reserve(nq);
+    // which queries to scan: a flag each, in parallel (each query's own), then compacted in
+    // index order
+    std::vector<uint8_t> scan(nq);
+  #pragma omp parallel for schedule(static)
     for (int64_t k = 0; k < nq; ++k) {
       bool near = true;
       for (int a = 0; a < 3; ++a) {
         double u = g.coord(static_cast<double>(q[3 * k + a]), a);
         near = near && u >= -(g.reach[a] + 2.0) && u <= static_cast<double>(g.n[a]) + g.reach[a] + 2.0;
       }
-      if (near) kept.push_back(static_cast<index_t>(k));
+      scan[k] = near && src->may_reach(q + 3 * k);
+    }
+    std::vector<index_t> kept;
+    kept.reserve(nq);
+    for (int64_t k = 0; k < nq; ++k) {
+      if (scan[k]) kept.push_back(static_cast<index_t>(k));
     }
     auto qkey = [&](index_t k) {
       const scalar_t* p = q + 3 * static_cast<int64_t>(k);
@@ -418,7 +478,7 @@ SearchOut search(const at::Tensor& query_t, const at::Tensor& source_t, bool sel
       for (size_t c = 1; c < next.size(); ++c) next[c] += next[c - 1];
       qorder.resize(nk);
       for (int64_t k = 0; k < nk; ++k) qorder[next[key[k]]++] = kept[k];
-    } else if (g.dense) {
+    } else if (g.dense && ns > CACHED_SOURCES) {   // few queries, many sources: sort them
       std::vector<std::pair<int64_t, index_t>> kk(nk);
       for (int64_t k = 0; k < nk; ++k) kk[k] = {qkey(kept[k]), kept[k]};
       std::sort(kk.begin(), kk.end());
