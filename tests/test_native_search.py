@@ -130,7 +130,7 @@ def test_a_cross_search_skips_only_the_queries_no_source_reaches(spacing):
 def test_a_query_whose_one_source_is_a_whole_radius_along_the_major_axis_is_scanned():
     """The pruning's reach along the major axis: isolated sources in a long box (x major) and
     queries just inside and outside the radius from each, along x and off it; the one pair
-    of such a query may sit D + 1 cells away along x, and must not be lost."""
+    of such a query sits up to D cells away along x (cells r'/D long), and must not be lost."""
     g = torch.Generator().manual_seed(9)
     s = torch.rand(400, 3, generator=g, dtype=torch.float64) * torch.tensor([40.0, 4.0, 4.0])
     r = 0.4

@@ -23,8 +23,9 @@
 // decides, LANES candidates at a time with the tail masked (no data-dependent branch per
 // candidate). Queries are taken in cell order (locality), in blocks of BLOCK: a cross search
 // leaves out the queries no source can reach (the sources' occupied cells dilated by a scan's
-// reach, Sources::reachable) and, against few sources (held in the cache whatever the order),
-// takes the rest in index order. Each block collects its hits (original source indices) query
+// reach, Sources::reachable) and takes the rest by a counting sort of their cells when they
+// are many, else, against few sources (mostly in the cache whatever the order), in index
+// order. Each block collects its hits (original source indices) query
 // by query and sorts each query's short list (by rank, branch-free), so a query's neighbours
 // come out in increasing j. Blocks are fixed, so the result
 // does not depend on the threads. Then one parallel pass writes the int64 output at each query's
@@ -71,10 +72,10 @@ constexpr size_t RANK_SORT_MAX = 64;  // longer lists of hits: std::sort
 constexpr double SLACK = 1.0 / 64; // cells added to each end of a major-axis range
 constexpr int Q = 32;              // gaps to a column are tabulated in steps of 1/Q column
 constexpr double FLOOR_OFF = 64.0; // > reach + 2 + w: makes the floor a truncation
-// a cross search with at most this many sources (their sorted arrays a few hundred KiB, held
-// in the cache whatever the order) takes too few queries for a counting sort in index order:
-// sorting them costs more than their locality gains (measured: a boundary's 31 592 wall
-// samples against 20 026 fluid queries, 0.96 -> 0.67 ms)
+// a cross search against at most this many sources (their sorted arrays at most 1-2 MiB,
+// mostly in the cache whatever the order) takes queries too few for the counting sort in index
+// order: sorting them by cell cost more than their locality gained (measured: a boundary's
+// 31 592 wall samples against 20 026 fluid queries, 0.96 -> 0.67 ms)
 constexpr int64_t CACHED_SOURCES = 1 << 16;
 
 // Radius deciding which cells to scan: above r by more than any rounding can move a pair (a
@@ -209,12 +210,14 @@ struct Sources {
   std::vector<index_t> order;             // sorted position -> source index
   std::vector<scalar_t> sx, sy, sz;
   std::vector<index_t> sj;
-  // cross searches, dense grids: reachable[c] is 0 when no source lies in a cell a query in
-  // cell c scans (the cells within one column of it across, D + 1 cells along the major
-  // axis), so such a query is skipped without scanning; empty: no pruning
+  // cross searches, dense grids, queries many against the cells: reachable[c] is 0 only when
+  // no source lies within K columns of cell c across and D + 1 cells along the major axis (a
+  // box holding every cell a query in c scans), so such a query is skipped without scanning;
+  // empty: no pruning. Built with the sources' side, so a kept side (the walls) builds it once
   std::vector<uint8_t> reachable;
 
-  Sources(const scalar_t* s, int64_t ns, double r, bool cross) {
+  // ``queries``: how many points the first search takes (0: a self search, no mask)
+  Sources(const scalar_t* s, int64_t ns, double r, int64_t queries) {
     // bounds of the sources (float64)
     double lo[3], hi[3];
     for (int a = 0; a < 3; ++a) {
@@ -291,7 +294,9 @@ struct Sources {
       }
       table.start.push_back(static_cast<index_t>(ns));
     }
-    if (cross && g.dense) build_reachable();
+    // the mask costs a few passes over the cells: worth it where the queries are many
+    // against them (the counting sort's test); few queries are cheaper scanned
+    if (queries > 0 && g.dense && 16 * queries >= g.n[0] * g.n[1] * g.n[2]) build_reachable();
     // sorted source coordinates, one array per axis
     // (padded by LANES zeros for the masked tail of a range), and the source index of each
     sx.assign(ns + LANES, 0);
@@ -428,7 +433,7 @@ SearchOut search(const at::Tensor& query_t, const at::Tensor& source_t, bool sel
   if (!src && !self_search && count_nonfinite(s, ns)) return empty(2);
   if (nq == 0 || ns == 0) return empty(0);
   if (!src) {
-    src = std::make_shared<const Sources<scalar_t, index_t>>(s, ns, r, !self_search);
+    src = std::make_shared<const Sources<scalar_t, index_t>>(s, ns, r, self_search ? 0 : nq);
     if (!self_search) keep_sources<scalar_t, index_t>(source_t, r, src);
   }
   const Grid& g = src->g;
@@ -441,7 +446,9 @@ SearchOut search(const at::Tensor& query_t, const at::Tensor& source_t, bool sel
   const int64_t nx = g.n[g.mj], ny = g.n[g.ay];
 
   // the queries in cell order (a self search: the sorted sources); a cross search leaves out
-  // queries out of reach of the bounding box
+  // queries out of reach of the bounding box and those the reachable mask rules out, and
+  // takes the rest by a counting sort of their cells when they are many, sorted by cell
+  // against many sources, else in index order
   std::vector<index_t> qorder;
   if (self_search) {
     qorder = order;
