@@ -252,12 +252,10 @@ def with_geometry(x: torch.Tensor, boundary: Boundary | None, rows: Rows, j, wal
             raise ValueError(f"with_geometry: the geometry given is of {r.numel()} and "
                              f"{br.numel()} pairs, the rows of {rows.index.numel()} and "
                              f"{wall_rows.index.numel()}")
-    elif boundary is not None:
-        dx, r = pair_geometry(x, rows.index, x, j)
-        bdx, br = pair_geometry(x, wall_rows.index, boundary.x, bj, boundary.axes)
     else:
         dx, r = pair_geometry(x, rows.index, x, j)
-        bdx, br = no_wall_geometry(x)
+        bdx, br = no_wall_geometry(x) if boundary is None else \
+            pair_geometry(x, wall_rows.index, boundary.x, bj, boundary.axes)
     return Neighbours(rows=rows, j=j, wall_rows=wall_rows, bj=bj, radius=radius, dx=dx, r=r,
                       bdx=bdx, br=br, cutoff=radius if cutoff is None else cutoff, n=x.shape[0],
                       m=0 if boundary is None else boundary.x.shape[0])

@@ -506,8 +506,8 @@ def _keep_attachment(body: bytes, start: int, attachments: tuple[str, dict[str, 
     """Put an attachment record's data under its name when the name has the prefix and the
     record's CRC (of everything before it; 0: none written) matches."""
     prefix, kept = attachments
-    crc = int.from_bytes(body[-4:], "little")
-    if len(body) < 4 or (crc and zlib.crc32(memoryview(body)[:-4]) != crc):
+    crc = int.from_bytes(body[-4:], "little") if len(body) >= 4 else None
+    if crc is None or (crc and zlib.crc32(memoryview(body)[:-4]) != crc):
         report.bad_chunks.append((start, "attachment record: CRC mismatch"))
         return                       # its length framed it: the scan goes on after it
     try:

@@ -111,8 +111,7 @@ def radius_rows_native(query: torch.Tensor, source: torch.Tensor | None, radius:
         if not wide_index and wide:
             raise ValueError(f"native cell list: more than {NARROW_MAX} points need wide_index")
         wide = bool(wide_index)
-    i, j, status, offsets, dxt, dist = ext.radius_rows(q, s, self_search, r, wide, True,
-                                                       geometry)
+    i, j, status, offsets, dxt, dist = ext.radius_rows(q, s, self_search, r, wide, geometry)
     if status:
         name, x = ("query", query) if status == 1 else ("source", source)
         check_finite(name, x)

@@ -25,12 +25,11 @@
 // leaves out the queries no source can reach (the sources' occupied cells dilated by a scan's
 // reach, Sources::reachable) and takes the rest by a counting sort of their cells when they
 // are many, else, against few sources (mostly in the cache whatever the order), in index
-// order. Each block collects its hits (original source indices) query
-// by query and sorts each query's short list (by rank, branch-free), so a query's neighbours
-// come out in increasing j. Blocks are fixed, so the result
-// does not depend on the threads. Then one parallel pass writes the int64 output at each query's
-// offset (prefix sum of the counts), on transparent huge pages where the OS offers them, and
-// (radius_rows) the pairs' geometry beside it; the offsets are returned too.
+// order. Each block collects its hits (original source indices) query by query and sorts each
+// query's short list (by rank, branch-free), so a query's neighbours come out in increasing j.
+// Blocks are fixed, so the result does not depend on the threads. Then one parallel pass writes
+// the int64 output at each query's offset (prefix sum of the counts), on transparent huge pages
+// where the OS offers them, with the pairs' geometry when asked; the offsets are returned too.
 //
 // A cross search skips queries farther than r' (plus two cells) from the sources' bounding box
 // along some axis: any position, however far or large, is safe. Its sources' side (grid, sorted
@@ -339,16 +338,16 @@ struct Sources {
     reachable = std::move(b);
   }
 
-  // false only when a query at p certainly finds no source (reachable says so for its cell);
-  // a query outside the grid is scanned as before
-  bool may_reach(const scalar_t* p) const {
+  // false only when a query at cell coordinates u (g.coord per original axis) certainly finds
+  // no source (reachable says so for its cell); a query outside the grid is scanned as before
+  bool may_reach(const double* u) const {
     if (reachable.empty()) return true;
     int64_t c[3];
     const int axes[3] = {g.az, g.ay, g.mj};
     for (int k = 0; k < 3; ++k) {
-      const double u = std::floor(g.coord(static_cast<double>(p[axes[k]]), axes[k]));
-      if (!(u >= 0.0 && u < static_cast<double>(g.n[axes[k]]))) return true;
-      c[k] = static_cast<int64_t>(u);
+      const double f = std::floor(u[axes[k]]);
+      if (!(f >= 0.0 && f < static_cast<double>(g.n[axes[k]]))) return true;
+      c[k] = static_cast<int64_t>(f);
     }
     return reachable[(c[0] * g.n[g.ay] + c[1]) * g.n[g.mj] + c[2]] != 0;
   }
@@ -404,16 +403,16 @@ void keep_sources(const at::Tensor& t, double r,
                   t.numel(), t._version(), r, std::move(sources)});
 }
 
-// What a search returns: the pairs (i, j) and a status (0 ok, 1 non-finite query, 2
-// non-finite source); with rows, also the run offsets of i (nq + 1: query k's pairs are
-// offsets[k] .. offsets[k + 1] - 1), and with geometry the pair geometry at these positions,
+// What a search returns: the pairs (i, j), a status (0 ok, 1 non-finite query, 2 non-finite
+// source), the run offsets of i (nq + 1: query k's pairs are offsets[k] .. offsets[k + 1] - 1),
+// and with geometry the pair geometry at these positions (else empty),
 // dx = q[i] - s[j] as (3, P) rows and r = sqrt((dx*dx + dy*dy) + dz*dz), the arithmetic of
 // nodes/native_pairs.cpp's geometry (both built without fused multiply-adds), bit for bit.
 using SearchOut = std::tuple<at::Tensor, at::Tensor, int64_t, at::Tensor, at::Tensor, at::Tensor>;
 
 template <typename scalar_t, typename index_t>
 SearchOut search(const at::Tensor& query_t, const at::Tensor& source_t, bool self_search,
-                 double r, bool rows, bool geometry) {
+                 double r, bool geometry) {
   const scalar_t* q = query_t.data_ptr<scalar_t>();
   const scalar_t* s = self_search ? q : source_t.data_ptr<scalar_t>();
   const int64_t nq = query_t.size(0);
@@ -421,7 +420,7 @@ SearchOut search(const at::Tensor& query_t, const at::Tensor& source_t, bool sel
   auto opts = at::TensorOptions().dtype(at::kLong);
   auto empty = [&](int64_t status) {
     return std::make_tuple(at::empty({0}, opts), at::empty({0}, opts), status,
-                           rows ? at::zeros({nq + 1}, opts) : at::empty({0}, opts),
+                           at::zeros({nq + 1}, opts),
                            at::empty({3, 0}, query_t.options()),
                            at::empty({0}, query_t.options()));
   };
@@ -458,12 +457,14 @@ SearchOut search(const at::Tensor& query_t, const at::Tensor& source_t, bool sel
     std::vector<uint8_t> scan(nq);
   #pragma omp parallel for schedule(static)
     for (int64_t k = 0; k < nq; ++k) {
+      double u[3];
       bool near = true;
       for (int a = 0; a < 3; ++a) {
-        double u = g.coord(static_cast<double>(q[3 * k + a]), a);
-        near = near && u >= -(g.reach[a] + 2.0) && u <= static_cast<double>(g.n[a]) + g.reach[a] + 2.0;
+        u[a] = g.coord(static_cast<double>(q[3 * k + a]), a);
+        near = near && u[a] >= -(g.reach[a] + 2.0) &&
+               u[a] <= static_cast<double>(g.n[a]) + g.reach[a] + 2.0;
       }
-      scan[k] = near && src->may_reach(q + 3 * k);
+      scan[k] = near && src->may_reach(u);
     }
     std::vector<index_t> kept;
     kept.reserve(nq);
@@ -620,8 +621,7 @@ SearchOut search(const at::Tensor& query_t, const at::Tensor& source_t, bool sel
     }
     std::vector<index_t>().swap(h);
   });
-  return std::make_tuple(out_i, out_j, int64_t(0), rows ? out_offsets : at::empty({0}, opts),
-                         out_dx, out_r);
+  return std::make_tuple(out_i, out_j, int64_t(0), out_offsets, out_dx, out_r);
 }
 
 }  // namespace
@@ -629,10 +629,9 @@ SearchOut search(const at::Tensor& query_t, const at::Tensor& source_t, bool sel
 // Pairs of query (N, 3) against source (M, 3), or query against itself when self_search.
 // Both contiguous float32 or float64 CPU tensors; r finite and > 0 (validated in Python).
 // Returns (i, j, status, offsets, dx, r): status 0 ok, 1 non-finite query, 2 non-finite source
-// (then empty); offsets (N + 1) when rows, else empty; dx (3, P) and r (P) when geometry, else
-// empty (SearchOut above).
+// (then empty); offsets (N + 1); dx (3, P) and r (P) when geometry, else empty (SearchOut).
 SearchOut radius_rows(const at::Tensor& query, const at::Tensor& source, bool self_search,
-                      double r, bool wide_index, bool rows, bool geometry) {
+                      double r, bool wide_index, bool geometry) {
   TORCH_CHECK(query.device().is_cpu() && query.is_contiguous() && query.dim() == 2 &&
                   query.size(1) == 3, "native cell list: query must be a contiguous CPU (n, 3) tensor");
   if (!self_search) {
@@ -641,25 +640,15 @@ SearchOut radius_rows(const at::Tensor& query, const at::Tensor& source, bool se
                 "native cell list: source must be a contiguous CPU (m, 3) tensor of query's dtype");
   }
   if (query.scalar_type() == at::kFloat) {
-    return wide_index ? search<float, int64_t>(query, source, self_search, r, rows, geometry)
-                      : search<float, int32_t>(query, source, self_search, r, rows, geometry);
+    return wide_index ? search<float, int64_t>(query, source, self_search, r, geometry)
+                      : search<float, int32_t>(query, source, self_search, r, geometry);
   }
   TORCH_CHECK(query.scalar_type() == at::kDouble, "native cell list: float32 or float64 only");
-  return wide_index ? search<double, int64_t>(query, source, self_search, r, rows, geometry)
-                    : search<double, int32_t>(query, source, self_search, r, rows, geometry);
-}
-
-// The pairs alone: (i, j, status).
-std::tuple<at::Tensor, at::Tensor, int64_t> radius_pairs(const at::Tensor& query,
-                                                         const at::Tensor& source,
-                                                         bool self_search, double r,
-                                                         bool wide_index) {
-  auto out = radius_rows(query, source, self_search, r, wide_index, false, false);
-  return std::make_tuple(std::get<0>(out), std::get<1>(out), std::get<2>(out));
+  return wide_index ? search<double, int64_t>(query, source, self_search, r, geometry)
+                    : search<double, int32_t>(query, source, self_search, r, geometry);
 }
 
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
-  m.def("radius_pairs", &radius_pairs, "exact fixed-radius pairs, native cell list");
-  m.def("radius_rows", &radius_rows, "the pairs with their row offsets and, optionally, their "
-        "geometry");
+  m.def("radius_rows", &radius_rows, "exact fixed-radius pairs with their row offsets and, "
+        "optionally, their geometry: native cell list");
 }
