@@ -32,7 +32,12 @@ try:
 except ImportError:        # not POSIX: builds are not serialised between processes
     fcntl = None
 
-CFLAGS = ["-O3", "-fopenmp", "-ffp-contract=off", "-std=c++17"]
+# -ffp-contract=off: no fused multiply-adds, so the kernels round as the torch bodies do.
+# -fno-math-errno -fno-trapping-math: sqrt sets no errno and no operation is taken to trap,
+# so the compiler may vectorise the per-cell loops whose selects guard a division (the values
+# are the same IEEE operations: nothing is reassociated).
+CFLAGS = ["-O3", "-fopenmp", "-ffp-contract=off", "-fno-math-errno", "-fno-trapping-math",
+          "-std=c++17"]
 LDFLAGS = ["-fopenmp"]
 
 _TELLING = re.compile(r"error:|not found|no such file|cannot|fatal|undefined", re.IGNORECASE)

@@ -382,7 +382,10 @@ Tensor sample(Tensor f, Tensor x, std::vector<double> lo, double cell) {
 // 1 / phi where phi >= floor, else 0: a cell's low-pass velocity u = M / phi
 // (guide_solve.low_pass_velocity) is then M times it, each component (one division a cell,
 // not three: float32 rounding apart from the torch body's quotient)
-inline float inverse_phi(float phi, float floor) { return phi >= floor ? 1.0f / phi : 0.0f; }
+inline float inverse_phi(float phi, float floor) {
+  const float inv = 1.0f / (phi >= floor ? phi : 1.0f);   // no division by a small phi: the
+  return phi >= floor ? inv : 0.0f;                       // loops that call it vectorise
+}
 
 // Cells [lo, hi) per axis of a grid: the box a block of fields covers, or the cells outside
 // which a field is zero.
@@ -429,17 +432,48 @@ struct BlockView {
   BlockView(const Tensor& block, const Box& b)
       : data(block.data_ptr<float>()), box(b), s1(block.size(2)), s2(block.size(3)),
         cells(block.size(1) * block.size(2) * block.size(3)) {}
-
-  // the four values at grid cell (i, j, k) into out
-  void at(int64_t i, int64_t j, int64_t k, float* out) const {
-    if (!box.holds(i, j, k)) {
-      for (int ch = 0; ch < 4; ++ch) out[ch] = 0.0f;
-      return;
-    }
-    const int64_t q = ((i - box.lo[0]) * s1 + (j - box.lo[1])) * s2 + (k - box.lo[2]);
-    for (int ch = 0; ch < 4; ++ch) out[ch] = data[ch * cells + q];
-  }
 };
+
+// One z row of a block's four fields at grid (i, j), zero-padded to the grid's nz cells: the
+// values the block holds there, 0 elsewhere (so that the per-cell passes below read plain
+// arrays).
+void load_row(const BlockView& B, int64_t i, int64_t j, int64_t nz, float* row) {
+  std::fill(row, row + 4 * nz, 0.0f);
+  const Box& b = B.box;
+  if (i < b.lo[0] || i >= b.hi[0] || j < b.lo[1] || j >= b.hi[1] || b.size(2) <= 0) return;
+  const int64_t q = ((i - b.lo[0]) * B.s1 + (j - b.lo[1])) * B.s2;
+  for (int ch = 0; ch < 4; ++ch)
+    std::copy(B.data + ch * B.cells + q, B.data + ch * B.cells + q + B.s2,
+              row + ch * nz + b.lo[2]);
+}
+
+// The per-fine-cell terms of guide_sources over z cells [z0, z1) of one row: l, h the
+// preview's and the HR run's four fields (each a row of nz), w the region's weights; out a,
+// W e rate_x, |W e|, W phi_LR, W chi phi_HR, W chi phi_HR |u_LR - u_HR|.
+void source_terms(const float* __restrict l, const float* __restrict h,
+                  const float* __restrict w, float* __restrict a, float* __restrict r,
+                  float* __restrict t0, float* __restrict t1, float* __restrict t2,
+                  float* __restrict t3, int64_t z0, int64_t z1, int64_t nz, float fa,
+                  float rate, float inv_chi, float fl) {
+  for (int64_t k = z0; k < z1; ++k) {
+    const float pl = l[k], ph = h[k], wc = w[k];
+    a[k] = std::max(0.5f * (ph + pl), fa);
+    const float we = wc * (ph - pl);
+    r[k] = we * rate;
+    t0[k] = std::fabs(we);
+    t1[k] = wc * pl;
+    const float chi = std::min(std::max(pl * inv_chi, 0.0f), 1.0f);
+    const float wv = (wc * chi) * ph;
+    const float il = inverse_phi(pl, fl), ih = inverse_phi(ph, fl);
+    float du2 = 0.0f;
+    for (int k3 = 0; k3 < 3; ++k3) {
+      const float du = l[(k3 + 1) * nz + k] * il - h[(k3 + 1) * nz + k] * ih;
+      du2 += du * du;
+    }
+    t2[k] = wv;
+    t3[k] = wv * std::sqrt(du2);
+  }
+}
 
 // The position term's data of one update (guide_solve.guide_correction), on the solve's grid:
 // per fine cell the mobility a = max((phi_HR + phi_LR) / 2, a_floor) and the source
@@ -452,6 +486,9 @@ struct BlockView {
 // (zero elsewhere); w: the region's weights (nx, ny, nz); all float32. Outside the box holding
 // both blocks (the work box) a fine cell has a = a_floor and no source, and a coarse cell
 // wholly outside it is not visited.
+// Each coarse x plane first computes its fine cells' terms row by row over plain arrays (the
+// loop the compiler vectorises), then adds them per coarse cell and into the plane's sums in
+// the order of the fine cells within each coarse cell.
 std::tuple<Tensor, Tensor, std::vector<double>> guide_sources(
     Tensor lr, std::vector<int64_t> lr_start, Tensor hr, std::vector<int64_t> hr_start, Tensor w,
     int64_t factor, double rate_x, double a_floor, double phi_floor, double chi_full) {
@@ -487,11 +524,38 @@ std::tuple<Tensor, Tensor, std::vector<double>> guide_sources(
   std::fill(R, R + first * plane, 0.0f);
   std::fill(A + last * plane, A + m[0] * plane, fa);
   std::fill(R + last * plane, R + m[0] * plane, 0.0f);
+  const int64_t nz = n[2], slab = factor * n[1] * nz;
+  // the work box's z cells (none when it is empty)
+  const int64_t z0 = std::min(wb.lo[2], nz), z1 = std::max(z0, std::min(wb.hi[2], nz));
   at::parallel_for(first, last, grain(12 * plane * factor * factor * factor),
                    [&](int64_t pb, int64_t pe) {
+  // a fine slab's terms: a, W e rate_x, |W e|, W phi_LR, W chi phi_HR, W chi phi_HR |du|
+  std::vector<float> ta(slab), tr(slab), t0(slab), t1(slab), t2(slab), t3(slab);
+  std::vector<float> hrow(4 * nz), lrow(4 * nz);
   for (int64_t I = pb; I < pe; ++I) {
     std::array<double, 4>& s = plane_sums[I];
     const int64_t i0 = I * factor, i1 = std::min(i0 + factor, n[0]);
+    for (int64_t i = i0; i < i1; ++i)
+      for (int64_t j = 0; j < n[1]; ++j) {
+        const int64_t r0 = ((i - i0) * n[1] + j) * nz;
+        float* __restrict pa = ta.data() + r0;
+        float* __restrict pr = tr.data() + r0;
+        float* __restrict p0 = t0.data() + r0;
+        float* __restrict p1 = t1.data() + r0;
+        float* __restrict p2 = t2.data() + r0;
+        float* __restrict p3 = t3.data() + r0;
+        std::fill(pa, pa + nz, fa);
+        std::fill(pr, pr + nz, 0.0f);
+        std::fill(p0, p0 + nz, 0.0f);
+        std::fill(p1, p1 + nz, 0.0f);
+        std::fill(p2, p2 + nz, 0.0f);
+        std::fill(p3, p3 + nz, 0.0f);
+        if (i < wb.lo[0] || i >= wb.hi[0] || j < wb.lo[1] || j >= wb.hi[1]) continue;
+        load_row(HV, i, j, nz, hrow.data());
+        load_row(LV, i, j, nz, lrow.data());
+        source_terms(lrow.data(), hrow.data(), W + (i * n[1] + j) * nz, pa, pr, p0, p1, p2, p3,
+                     z0, z1, nz, fa, rate, inv_chi, fl);
+      }
     for (int64_t J = 0; J < m[1]; ++J)
       for (int64_t K = 0; K < m[2]; ++K) {
         const int64_t j0 = J * factor, j1 = std::min(j0 + factor, n[1]);
@@ -508,30 +572,14 @@ std::tuple<Tensor, Tensor, std::vector<double>> guide_sources(
         for (int64_t i = i0; i < i1; ++i)
           for (int64_t j = j0; j < j1; ++j)
             for (int64_t k = k0; k < k1; ++k) {
-              if (!wb.holds(i, j, k)) {
-                sum_a += fa;
-                continue;
-              }
-              const int64_t c = (i * n[1] + j) * n[2] + k;
-              float h[4], l[4];
-              HV.at(i, j, k, h);
-              LV.at(i, j, k, l);
-              const float pl = l[0], ph = h[0], wc = W[c];
-              sum_a += std::max(0.5f * (ph + pl), fa);
-              const float we = wc * (ph - pl);
-              sum_r += we * rate;
-              s[0] += std::fabs(we);
-              s[1] += static_cast<double>(wc * pl);
-              const float chi = std::min(std::max(pl * inv_chi, 0.0f), 1.0f);
-              const float wv = (wc * chi) * ph;
-              const float il = inverse_phi(pl, fl), ih = inverse_phi(ph, fl);
-              float du2 = 0.0f;
-              for (int k3 = 0; k3 < 3; ++k3) {
-                const float du = l[k3 + 1] * il - h[k3 + 1] * ih;
-                du2 += du * du;
-              }
-              s[2] += wv;
-              s[3] += static_cast<double>(wv * std::sqrt(du2));
+              const int64_t f = ((i - i0) * n[1] + j) * nz + k;
+              sum_a += ta[f];
+              if (!wb.holds(i, j, k)) continue;
+              sum_r += tr[f];
+              s[0] += t0[f];
+              s[1] += static_cast<double>(t1[f]);
+              s[2] += t2[f];
+              s[3] += static_cast<double>(t3[f]);
             }
         const float count = static_cast<float>((i1 - i0) * (j1 - j0) * (k1 - k0));
         A[coarse] = sum_a / count;
@@ -565,6 +613,43 @@ struct Taps1 {
   }
 };
 
+// d psi / d axis over a row of cells from the rows of psi before (lo) and after (hi) them
+// along the axis: (hi - lo) / span, span the cell (one-sided, at the grid's faces) or twice it
+// (central), as torch.gradient
+void gradient_across(const float* __restrict lo, const float* __restrict hi, float* __restrict g,
+                     int64_t len, float span) {
+  for (int64_t k = 0; k < len; ++k) g[k] = (hi[k] - lo[k]) / span;
+}
+
+// The velocity change over one row of hr's block (guide_velocity): g0, g1, g2 the gradient of
+// psi (0 without the position term), clamped here to ``fmax``; l the preview's four fields at
+// the row's cells (rows of ``lstride``), h the HR run's (rows of ``hstride``), w and s the
+// region's W and S; out d (rows of ``hstride``: dv, then S) and gs = |g| S.
+void velocity_row(float* __restrict g0, float* __restrict g1, float* __restrict g2,
+                  const float* __restrict l, int64_t lstride, const float* __restrict h,
+                  int64_t hstride, const float* __restrict w, const float* __restrict s,
+                  float* __restrict d, float* __restrict gs, int64_t len, float fb, float fmax,
+                  float inv_chi, float fl) {
+  for (int64_t k = 0; k < len; ++k) {
+    const float speed = std::sqrt((g0[k] * g0[k] + g1[k] * g1[k]) + g2[k] * g2[k]);
+    const float f = speed > fmax ? fmax / std::max(speed, 1e-30f) : 1.0f;
+    g0[k] *= f;
+    g1[k] *= f;
+    g2[k] *= f;
+    gs[k] = std::sqrt((g0[k] * g0[k] + g1[k] * g1[k]) + g2[k] * g2[k]) * s[k];
+    const float pl = l[k], ph = h[k];
+    const float wchi = w[k] * std::min(std::max(pl * inv_chi, 0.0f), 1.0f);
+    const float il = inverse_phi(pl, fl), ih = inverse_phi(ph, fl);
+    const float du0 = l[lstride + k] * il - h[hstride + k] * ih;
+    const float du1 = l[2 * lstride + k] * il - h[2 * hstride + k] * ih;
+    const float du2 = l[3 * lstride + k] * il - h[3 * hstride + k] * ih;
+    d[k] = fb * (wchi * du0 + s[k] * g0[k]);
+    d[hstride + k] = fb * (wchi * du1 + s[k] * g1[k]);
+    d[2 * hstride + k] = fb * (wchi * du2 + s[k] * g2[k]);
+    d[3 * hstride + k] = s[k];
+  }
+}
+
 // The velocity change of one update (guide_solve.guide_correction) over the cells of hr's
 // block: dv = beta [W chi (u_LR - u_HR) + S g], g = grad psi with |g| clamped to max_speed
 // (no position term when psi is empty), and S; with the largest |g| S over the block. psi
@@ -573,7 +658,9 @@ struct Taps1 {
 // then differentiated by torch.gradient's rule (central inside the grid, one-sided at its
 // faces, 0 along an axis of one cell). lr, hr: (4, ...) blocks from ``lr_start``,
 // ``hr_start`` (zero elsewhere); w, s: (nx, ny, nz); float32. Returns hr's block
-// (4, n0, n1, n2): dv, then S.
+// (4, n0, n1, n2): dv, then S. Row by row over plain arrays (the loops the compiler
+// vectorises): psi interpolated along z once per coarse row, then across; the gradient; the
+// change.
 std::tuple<Tensor, double> guide_velocity(Tensor lr, std::vector<int64_t> lr_start, Tensor hr,
                                           std::vector<int64_t> hr_start, Tensor w, Tensor s,
                                           Tensor psi, int64_t factor, double cell, double beta,
@@ -617,68 +704,77 @@ std::tuple<Tensor, double> guide_velocity(Tensor lr, std::vector<int64_t> lr_sta
     const float* P = psi.data_ptr<float>();
     const Taps1 tx(e.lo[0], e.hi[0], factor, m[0]), ty(e.lo[1], e.hi[1], factor, m[1]),
         tz(e.lo[2], e.hi[2], factor, m[2]);
-    at::parallel_for(0, es[0], grain(30 * es[1] * es[2]), [&](int64_t pb, int64_t pe) {
+    // every coarse row interpolated along z to the fine z cells: wz0 psi[z0] + wz1 psi[z1]
+    std::vector<float> zrows(m[0] * m[1] * es[2]);
+    at::parallel_for(0, m[0] * m[1], grain(4 * es[2]), [&](int64_t rb, int64_t re) {
+      for (int64_t row = rb; row < re; ++row) {
+        const float* src = P + row * m[2];
+        float* out = zrows.data() + row * es[2];
+        for (int64_t k = 0; k < es[2]; ++k)
+          out[k] = (1.0f - tz.w1[k]) * src[tz.i0[k]] + tz.w1[k] * src[tz.i1[k]];
+      }
+    });
+    at::parallel_for(0, es[0], grain(12 * es[1] * es[2]), [&](int64_t pb, int64_t pe) {
       for (int64_t i = pb; i < pe; ++i)
-        for (int64_t j = 0; j < es[1]; ++j)
+        for (int64_t j = 0; j < es[1]; ++j) {
+          const int64_t xs[2] = {tx.i0[i], tx.i1[i]}, ys[2] = {ty.i0[j], ty.i1[j]};
+          const float wx[2] = {1.0f - tx.w1[i], tx.w1[i]}, wy[2] = {1.0f - ty.w1[j], ty.w1[j]};
+          const float* __restrict r00 = zrows.data() + (xs[0] * m[1] + ys[0]) * es[2];
+          const float* __restrict r01 = zrows.data() + (xs[0] * m[1] + ys[1]) * es[2];
+          const float* __restrict r10 = zrows.data() + (xs[1] * m[1] + ys[0]) * es[2];
+          const float* __restrict r11 = zrows.data() + (xs[1] * m[1] + ys[1]) * es[2];
+          float* __restrict out = fine.data() + (i * es[1] + j) * es[2];
           for (int64_t k = 0; k < es[2]; ++k) {
-            const int64_t xs[2] = {tx.i0[i], tx.i1[i]}, ys[2] = {ty.i0[j], ty.i1[j]},
-                          zs[2] = {tz.i0[k], tz.i1[k]};
-            const float wx[2] = {1.0f - tx.w1[i], tx.w1[i]}, wy[2] = {1.0f - ty.w1[j], ty.w1[j]},
-                        wz[2] = {1.0f - tz.w1[k], tz.w1[k]};
             float acc = 0.0f;
-            for (int dx = 0; dx < 2; ++dx)
-              for (int dy = 0; dy < 2; ++dy) {
-                const float* row = P + (xs[dx] * m[1] + ys[dy]) * m[2];
-                acc += wx[dx] * (wy[dy] * (wz[0] * row[zs[0]] + wz[1] * row[zs[1]]));
-              }
-            fine[(i * es[1] + j) * es[2] + k] = acc;
+            acc += wx[0] * (wy[0] * r00[k]);
+            acc += wx[0] * (wy[1] * r01[k]);
+            acc += wx[1] * (wy[0] * r10[k]);
+            acc += wx[1] * (wy[1] * r11[k]);
+            out[k] = acc;
           }
+        }
     });
   }
-  // d psi / d axis at fine cell (i, j, k) of the grid (at q in the buffer), by
-  // torch.gradient's rule: central inside, one-sided at the grid's faces
-  const int64_t step[3] = {es[1] * es[2], es[2], 1};
   const float two_cells = 2.0f * fcell;
-  auto grad = [&](int axis, int64_t at, int64_t q) -> float {
-    if (n[axis] < 2) return 0.0f;
-    const int64_t d = step[axis];
-    if (at == 0) return (fine[q + d] - fine[q]) / fcell;
-    if (at == n[axis] - 1) return (fine[q] - fine[q - d]) / fcell;
-    return (fine[q + d] - fine[q - d]) / two_cells;
-  };
+  const int64_t step[2] = {es[1] * es[2], es[2]};
   std::vector<float> plane_largest(b[0], 0.0f);   // a max per x plane, then over the planes
   at::parallel_for(0, b[0], grain(60 * b[1] * b[2]), [&](int64_t pb, int64_t pe) {
+  std::vector<float> g(3 * b[2]), gs(b[2]), lrow(4 * n[2]);
   for (int64_t bi = pb; bi < pe; ++bi) {
     float& largest = plane_largest[bi];
-    for (int64_t bj = 0; bj < b[1]; ++bj)
-      for (int64_t bk = 0; bk < b[2]; ++bk) {
-        const int64_t i = hb.lo[0] + bi, j = hb.lo[1] + bj, k = hb.lo[2] + bk;
-        const int64_t c = (i * n[1] + j) * n[2] + k, q = (bi * b[1] + bj) * b[2] + bk;
-        float g[3] = {0.0f, 0.0f, 0.0f};
-        if (position) {
-          const int64_t qe = ((i - e.lo[0]) * es[1] + (j - e.lo[1])) * es[2] + (k - e.lo[2]);
-          g[0] = grad(0, i, qe);
-          g[1] = grad(1, j, qe);
-          g[2] = grad(2, k, qe);
-          const float speed = std::sqrt((g[0] * g[0] + g[1] * g[1]) + g[2] * g[2]);
-          if (speed > fmax) {
-            const float f = fmax / std::max(speed, 1e-30f);
-            for (float& gk : g) gk *= f;
+    const int64_t i = hb.lo[0] + bi;
+    for (int64_t bj = 0; bj < b[1]; ++bj) {
+      const int64_t j = hb.lo[1] + bj, k0 = hb.lo[2];
+      const int64_t c = (i * n[1] + j) * n[2] + k0, q = (bi * b[1] + bj) * b[2];
+      float *g0 = g.data(), *g1 = g0 + b[2], *g2 = g1 + b[2];
+      std::fill(g.begin(), g.end(), 0.0f);
+      if (position) {
+        // the row of fine psi values at (i, j) from cell k0, and its neighbours' rows
+        const int64_t qe = ((i - e.lo[0]) * es[1] + (j - e.lo[1])) * es[2] + (k0 - e.lo[2]);
+        const float* row = fine.data() + qe;
+        const int64_t at_ij[2] = {i, j};
+        float* gx[2] = {g0, g1};
+        for (int a = 0; a < 2; ++a) {
+          if (n[a] < 2) continue;
+          const int64_t d = step[a];
+          if (at_ij[a] == 0) gradient_across(row, row + d, gx[a], b[2], fcell);
+          else if (at_ij[a] == n[a] - 1) gradient_across(row - d, row, gx[a], b[2], fcell);
+          else gradient_across(row - d, row + d, gx[a], b[2], two_cells);
+        }
+        if (n[2] >= 2)
+          for (int64_t bk = 0; bk < b[2]; ++bk) {
+            const int64_t k = k0 + bk;
+            if (k == 0) g2[bk] = (row[bk + 1] - row[bk]) / fcell;
+            else if (k == n[2] - 1) g2[bk] = (row[bk] - row[bk - 1]) / fcell;
+            else g2[bk] = (row[bk + 1] - row[bk - 1]) / two_cells;
           }
-          largest = std::max(largest, std::sqrt((g[0] * g[0] + g[1] * g[1]) + g[2] * g[2])
-                                      * S[c]);
-        }
-        float l[4];
-        LV.at(i, j, k, l);
-        const float pl = l[0], ph = H[q];
-        const float wchi = W[c] * std::min(std::max(pl * inv_chi, 0.0f), 1.0f);
-        const float il = inverse_phi(pl, fl), ih = inverse_phi(ph, fl);
-        for (int a = 0; a < 3; ++a) {
-          const float du = l[a + 1] * il - H[(a + 1) * hcells + q] * ih;
-          D[a * hcells + q] = fb * (wchi * du + S[c] * g[a]);
-        }
-        D[3 * hcells + q] = S[c];
       }
+      load_row(LV, i, j, n[2], lrow.data());
+      velocity_row(g0, g1, g2, lrow.data() + k0, n[2], H + q, hcells, W + c, S + c, D + q,
+                   gs.data(), b[2], fb, fmax, inv_chi, fl);
+      if (position)
+        for (int64_t bk = 0; bk < b[2]; ++bk) largest = std::max(largest, gs[bk]);
+    }
   }
   });
   float largest = 0.0f;
