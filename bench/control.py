@@ -26,6 +26,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import statistics
 import sys
 import time
 from pathlib import Path
@@ -58,10 +59,31 @@ def interleaved(scene: str, demo: Path, runs: int, hr: str, until: float, sets: 
             times[k].append({"wall_s": wall, "cpu_s": cpu})
             log(f"  interleaved {n + 1}/{runs} {k:<10} wall {wall:7.1f} s  cpu {cpu:7.1f} s  "
                 f"(load {os.getloadavg()[0]:.1f})")
+    return {"runs": times, **overheads(times)}
+
+
+def overheads(times: dict[str, list[dict]]) -> dict:
+    """The guided run's extra time from interleaved ``times`` (per run kind, a list of
+    {wall_s, cpu_s}): on the fastest of each (the bar's measure), on the medians and pair by
+    pair (each guided run against the uncontrolled run just before it), which say how far
+    the machine's scatter reaches."""
     best = {k: {m: min(r[m] for r in v) for m in ("wall_s", "cpu_s")} for k, v in times.items()}
-    return {"runs": times, "fastest": best,
+    walls = {k: [r["wall_s"] for r in v] for k, v in times.items()}
+    return {"fastest": best,
             "wall_overhead": best["hr_guided"]["wall_s"] / best["hr"]["wall_s"] - 1.0,
-            "cpu_overhead": best["hr_guided"]["cpu_s"] / best["hr"]["cpu_s"] - 1.0}
+            "cpu_overhead": best["hr_guided"]["cpu_s"] / best["hr"]["cpu_s"] - 1.0,
+            "median_wall_overhead": statistics.median(walls["hr_guided"])
+            / statistics.median(walls["hr"]) - 1.0,
+            "pair_wall_overheads": [g / h - 1.0 for h, g in zip(walls["hr"], walls["hr_guided"])]}
+
+
+def _spread(timing: dict) -> str:
+    """The overhead on the medians and its range pair by pair, for the bar's line."""
+    pairs = timing.get("pair_wall_overheads")
+    if not pairs:
+        return ""
+    return (f" (fastest against fastest; medians {100 * timing['median_wall_overhead']:+.1f} %, "
+            f"pair by pair {100 * min(pairs):+.1f} to {100 * max(pairs):+.1f} %)")
 
 
 def bars(scene: str, report: dict, timing: dict | None) -> list[str]:
@@ -75,7 +97,7 @@ def bars(scene: str, report: dict, timing: dict | None) -> list[str]:
         lines.append(f"bar (guided >= 2x closer, <= 10 % wall, interleaved): "
                      f"{'met' if ok else 'NOT met'}: {closer:.2f}x, "
                      + ("overhead not measured (--interleave N)" if over is None
-                        else f"{100 * over:+.1f} % wall"))
+                        else f"{100 * over:+.1f} % wall" + _spread(timing)))
     if scene == "splash":
         worst = min(runs[d]["closer_than_uncontrolled"] for d, suffix, _ in RUNS
                     if suffix and d in runs)

@@ -104,3 +104,41 @@ def test_validation_rejects_bad_options(capsys):
     assert cli_main(["bench", "validation", "--parts", "nonsense"]) == 2
     assert "--parts: unknown part" in capsys.readouterr().err
     assert cli_main(["bench", "validation", "--hydro-levels", "huge"]) == 2
+
+
+def _control_bench():
+    """bench/control.py, a script, imported as a module."""
+    import importlib.util
+    from pathlib import Path
+    path = Path(__file__).resolve().parents[1] / "bench" / "control.py"
+    spec = importlib.util.spec_from_file_location("bench_control", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+@pytest.mark.parametrize("walls, met", [
+    ({"hr": [5.0, 5.4, 5.2], "hr_guided": [5.3, 5.9, 5.6]}, True),     # fastest +6 %
+    ({"hr": [5.0, 5.4, 5.2], "hr_guided": [5.6, 5.7, 5.8]}, False),    # fastest +12 %
+])
+def test_the_obstacle_bar_reads_the_fastest_runs_and_shows_the_spread(walls, met):
+    """The cost half of the obstacle's bar is the fastest guided run against the fastest
+    uncontrolled one; the line also gives the medians' overhead and the pairs' range, worked
+    out here by hand."""
+    bench = _control_bench()
+    times = {k: [{"wall_s": w, "cpu_s": 2 * w} for w in v] for k, v in walls.items()}
+    fastest = min(walls["hr_guided"]) / min(walls["hr"]) - 1
+    pairs = [g / h - 1 for h, g in zip(walls["hr"], walls["hr_guided"])]
+    median = sorted(walls["hr_guided"])[1] / sorted(walls["hr"])[1] - 1
+    timing = {"runs": times, **bench.overheads(times)}
+    assert timing["wall_overhead"] == pytest.approx(fastest)
+    assert timing["cpu_overhead"] == pytest.approx(fastest)
+    assert timing["median_wall_overhead"] == pytest.approx(median)
+    assert timing["pair_wall_overheads"] == pytest.approx(pairs)
+    report = {"runs": {"hr": {}, "hr_guided": {"closer_than_uncontrolled": 2.3}}}
+    [line] = bench.bars("dam_break_obstacle", report, timing)
+    assert line.startswith("bar (guided >= 2x closer, <= 10 % wall, interleaved): "
+                           + ("met" if met else "NOT met"))
+    assert f"{100 * fastest:+.1f} % wall" in line
+    assert f"medians {100 * median:+.1f} %" in line
+    assert f"pair by pair {100 * min(pairs):+.1f} to {100 * max(pairs):+.1f} %" in line
