@@ -46,6 +46,7 @@ from pathlib import Path, PurePosixPath, PureWindowsPath
 from typing import Any, Mapping, Sequence
 
 import mcap
+import numpy as np
 import orjson
 from mcap.well_known import MessageEncoding, SchemaEncoding
 from mcap.writer import CompressionType, IndexType, Writer
@@ -114,18 +115,35 @@ _ORJSON_OPTIONS = (orjson.OPT_NON_STR_KEYS | orjson.OPT_PASSTHROUGH_DATACLASS
                    | orjson.OPT_PASSTHROUGH_DATETIME)
 
 
+def _orjson_default(obj: Any) -> Any:
+    """orjson's hook: a tensor's or array's values written by orjson from its buffer
+    (OPT_SERIALIZE_NUMPY, as a verbatim fragment: 25x faster than ``tolist`` for a
+    keyframe's tensors on a 2-core VM), floats as float64 so that the text is what ``tolist``
+    would give (a float32 value widened exactly, not its shortest float32 form); the rest as
+    :func:`_json_default`."""
+    if hasattr(obj, "detach"):  # torch.Tensor
+        obj = obj.detach().cpu().numpy()
+    if isinstance(obj, np.ndarray) and obj.ndim > 0 and obj.dtype.kind in "fiub":
+        if obj.dtype.kind == "f" and obj.dtype != np.float64:
+            obj = obj.astype(np.float64)
+        return orjson.Fragment(orjson.dumps(np.ascontiguousarray(obj),
+                                            option=orjson.OPT_SERIALIZE_NUMPY))
+    return _json_default(obj)
+
+
 def encode_json(message: Mapping[str, Any]) -> bytes:
     """Compact UTF-8 JSON; NaN/Inf become ``null`` so the file stays valid JSON.
 
     Encoded by orjson (a keyframe's or a scene update's thousands of floats: 8-10x faster
     than the standard library, the floats written in their shortest round-trip form, so
-    they read back the same). Dataclasses and datetimes go to the same hook as before, which
+    they read back the same; tensors and arrays written from their buffers, the same text
+    as their ``tolist``). Dataclasses and datetimes go to the same hook as before, which
     refuses them (a node's state dumped into a message by mistake is an error, not a file
     full of tensors); what orjson refuses (integers beyond 64 bits, nesting deeper than 254,
     invalid UTF-8, types neither knows) goes to the standard library, which encodes it or
     says what it is."""
     try:
-        return orjson.dumps(message, default=_json_default, option=_ORJSON_OPTIONS)
+        return orjson.dumps(message, default=_orjson_default, option=_ORJSON_OPTIONS)
     except orjson.JSONEncodeError:
         pass
     text = json.dumps(_sanitize(message), separators=(",", ":"), allow_nan=False,

@@ -295,6 +295,26 @@ def test_json_encoding_reads_back_every_float_and_refuses_what_it_refused():
             encode_json({"v": bad})
 
 
+def test_tensors_and_arrays_are_written_as_their_lists():
+    """Tensors and arrays in a message (a keyframe's points and samples) are written from
+    their buffers: the same bytes as their ``tolist``, float32 values widened exactly (not
+    their shortest float32 form), NaN and Inf as null, views and empty arrays alike."""
+    import json
+    from sphgraph.runtime.mcap_output import encode_json
+    g = torch.Generator().manual_seed(3)
+    f32 = torch.randn(400, 3, generator=g) * 10.0 ** torch.randint(-8, 8, (400, 1), generator=g)
+    f32[5, 1], f32[7, 2] = float("nan"), float("inf")
+    values = {"f32": f32, "f64": f32.double() / 3.0, "f16": f32[:20].half(),
+              "b": f32[:, 0] > 0, "i": torch.arange(-5, 5), "u8": torch.arange(4).byte(),
+              "view": f32[::3, 1:], "t": f32.t(), "empty": torch.zeros(0, 3),
+              "scalar": torch.tensor(2.5), "np32": f32.numpy()[:4], "npf": np.float64(0.1)}
+    as_lists = {k: (v.tolist() if hasattr(v, "tolist") else v) for k, v in values.items()}
+    assert encode_json(values) == encode_json(as_lists)
+    back = json.loads(encode_json(values))
+    assert back["f32"][0] == [float(x) for x in f32[0]]       # widened float32 values
+    assert back["f32"][5][1] is None and back["f32"][7][2] is None
+
+
 def test_metadata_must_be_strings(tmp_path):
     with pytest.raises(TypeError):
         McapOutput(tmp_path, {"seed": 3})

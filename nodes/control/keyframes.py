@@ -52,11 +52,12 @@ KEYFRAME_SCHEMA = {
 
 
 def keyframe_message(time: float, step: int, points: MatchPoints, s: Samples) -> dict:
-    return {"time": time, "step": step, "count": points.k, "x": points.x.tolist(),
-            "radius": points.radius.tolist(), "weight": points.weight.tolist(),
-            "sigma_factor": points.sigma_factor, "d1": s.d1.tolist(), "d2": s.d2.tolist(),
-            "sparse": s.sparse.tolist(), "advect": points.advect,
-            "centroid": s.centroid.tolist()}
+    """The /keyframes message of samples s at the points; the tensors as they are (the MCAP
+    writer's JSON writes them from their buffers, as their ``tolist`` would read)."""
+    return {"time": time, "step": step, "count": points.k, "x": points.x,
+            "radius": points.radius, "weight": points.weight,
+            "sigma_factor": points.sigma_factor, "d1": s.d1, "d2": s.d2,
+            "sparse": s.sparse, "advect": points.advect, "centroid": s.centroid}
 
 
 @dataclass(frozen=True)
