@@ -470,3 +470,33 @@ def test_an_empty_frame_and_a_bad_box(monkeypatch):
     for bad in ([[0, 0, 0], [7, 5, 4]], [[2, 0, 0], [1, 5, 4]], [[0, 0], [1, 1]], "x"):
         with pytest.raises(ValueError, match="guide frame 0 .*malformed"):
             track_from_guide_messages([(0.0, {**m, "box": bad})])._frame(0)
+
+
+@pytest.mark.parametrize("case", ["blob", "negative_zero", "corner", "none", "full", "thin"])
+def test_native_pack_active_is_the_box_and_the_packing(ext, case):
+    """The /guide record's box and bytes in one native pass: the same box as active_box (a
+    cell held where some field is not +0 in float16, a -0 kept, values below float16's
+    smallest subnormal dropped) and the same bytes as pack_half over it."""
+    g = torch.Generator().manual_seed(len(case))
+    f = torch.zeros(4, 13, 9, 11)
+    if case == "blob":
+        f[:, 3:8, 2:6, 4:10] = torch.randn(4, 5, 4, 6, generator=g)
+        f[0, 9, 1, 2] = 1e-9                        # rounds to +0 in float16: not held
+    elif case == "negative_zero":
+        f[2, 5, 7, 1] = -0.0                        # -0's bits are not 0: held
+        f[1, 2, 3, 4] = 3.0
+    elif case == "corner":
+        f[3, 12, 8, 10] = 70000.0                   # beyond float16: inf
+    elif case == "full":
+        f = torch.randn(4, 13, 9, 11, generator=g)
+    elif case == "thin":
+        f = torch.zeros(4, 1, 9, 1)
+        f[0, 0, 4, 0] = 0.5
+    lo, hi, packed = ext.pack_active(f)
+    want_lo, want_hi = guide_track.active_box(f)
+    assert (lo, hi) == (want_lo, want_hi)
+    block = f[:, lo[0]:hi[0], lo[1]:hi[1], lo[2]:hi[2]]
+    with np.errstate(over="ignore"):
+        assert packed == guide_track.pack_half(block)
+    if case == "none":
+        assert (lo, hi, packed) == ([0, 0, 0], [0, 0, 0], b"")

@@ -126,15 +126,20 @@ def guide_record(time: float, step: int, spacing: float, grid: GuideGrid, fields
     """(message, attachment data) of fields (a :class:`Block`, zero outside it; phi, then M)
     over their :func:`active_box`, the values in the attachment ``name`` (module
     docstring)."""
-    lo, hi = active_box(fields.values)          # in the block's own cells
-    block = fields.values[:, lo[0]:hi[0], lo[1]:hi[1], lo[2]:hi[2]].float()
+    ext = native_kernels()
+    values = fields.values.detach().cpu().float()
+    if ext is not None:        # the box and the packing in one pass (the same box and bytes)
+        lo, hi, packed = ext.pack_active(values)
+    else:
+        lo, hi = active_box(values)              # in the block's own cells
+        packed = pack_half(values[:, lo[0]:hi[0], lo[1]:hi[1], lo[2]:hi[2]])
     if hi != [0, 0, 0]:                          # the grid's cells
         lo = [a + s for a, s in zip(lo, fields.start)]
         hi = [b + s for b, s in zip(hi, fields.start)]
     message = {"time": time, "step": step, "spacing": spacing, "grid": grid.describe(),
                "encoding": ATTACHED, "box": [lo, hi], "attachment": name}
     compressor = zstandard.ZstdCompressor(level=ZSTD_LEVEL, write_checksum=True)
-    return message, compressor.compress(pack_half(block))
+    return message, compressor.compress(packed)
 
 
 def guide_message(time: float, step: int, spacing: float, grid: GuideGrid,

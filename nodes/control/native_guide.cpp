@@ -994,6 +994,74 @@ pybind11::bytes pack_half(Tensor f) {
   return pybind11::bytes(out);
 }
 
+// The /guide record of fields f (C, n0, n1, n2) float32: (lo, hi, bytes), the smallest box of
+// cells holding every cell where some field is not +0 once rounded to float16 (its bits, so
+// that a -0 is kept: guide_track.active_box) and the fields over that box as pack_half packs
+// them; ([0, 0, 0], [0, 0, 0], no bytes) when there is no such cell. One conversion to float16
+// for both, instead of torch's for the box and pack_half's for the values.
+std::tuple<std::vector<int64_t>, std::vector<int64_t>, pybind11::bytes> pack_active(Tensor f) {
+  TORCH_CHECK(f.dim() == 4 && f.scalar_type() == torch::kFloat && f.device().is_cpu(),
+              "f: (C, n0, n1, n2) float32 on the CPU");
+  f = f.contiguous();
+  const int64_t C = f.size(0), n0 = f.size(1), n1 = f.size(2), n2 = f.size(3);
+  const int64_t n = n0 * n1 * n2;
+  const float* x = f.data_ptr<float>();
+  std::vector<uint16_t> bits(C * n);
+  // per x plane the j and k range of its held cells: (j_lo, j_hi, k_lo, k_hi), j_hi < 0: none
+  std::vector<std::array<int64_t, 4>> plane(n0);
+  at::parallel_for(0, n0, grain(4 * C * n1 * n2), [&](int64_t b, int64_t e) {
+    for (int64_t i = b; i < e; ++i) {
+      std::array<int64_t, 4> r = {n1, -1, n2, -1};
+      for (int64_t j = 0; j < n1; ++j)
+        for (int64_t k = 0; k < n2; ++k) {
+          const int64_t c = (i * n1 + j) * n2 + k;
+          bool held = false;
+          for (int64_t ch = 0; ch < C; ++ch) {
+            const uint16_t h = c10::Half(x[ch * n + c]).x;
+            bits[ch * n + c] = h;
+            held = held || h != 0;
+          }
+          if (held) {
+            r[0] = std::min(r[0], j);
+            r[1] = std::max(r[1], j);
+            r[2] = std::min(r[2], k);
+            r[3] = std::max(r[3], k);
+          }
+        }
+      plane[i] = r;
+    }
+  });
+  std::vector<int64_t> lo = {n0, n1, n2}, hi = {-1, -1, -1};
+  for (int64_t i = 0; i < n0; ++i) {
+    if (plane[i][1] < 0) continue;
+    lo[0] = std::min(lo[0], i);
+    hi[0] = std::max(hi[0], i);
+    lo[1] = std::min(lo[1], plane[i][0]);
+    hi[1] = std::max(hi[1], plane[i][1]);
+    lo[2] = std::min(lo[2], plane[i][2]);
+    hi[2] = std::max(hi[2], plane[i][3]);
+  }
+  if (hi[0] < 0) return {{0, 0, 0}, {0, 0, 0}, pybind11::bytes()};
+  for (int a = 0; a < 3; ++a) ++hi[a];
+  const int64_t s[3] = {hi[0] - lo[0], hi[1] - lo[1], hi[2] - lo[2]};
+  const int64_t count = C * s[0] * s[1] * s[2], row = s[2];
+  std::string out(2 * count, '\0');
+  // the box's rows (ch, i, j), each s[2] values, in C order
+  at::parallel_for(0, C * s[0] * s[1], grain(2 * row), [&](int64_t b, int64_t e) {
+    for (int64_t q = b; q < e; ++q) {
+      const int64_t ch = q / (s[0] * s[1]), i = lo[0] + (q / s[1]) % s[0], j = lo[1] + q % s[1];
+      const uint16_t* src = bits.data() + ch * n + (i * n1 + j) * n2 + lo[2];
+      char* low = &out[q * row];
+      char* high = &out[count + q * row];
+      for (int64_t k = 0; k < row; ++k) {
+        low[k] = static_cast<char>(src[k] & 0xff);
+        high[k] = static_cast<char>(src[k] >> 8);
+      }
+    }
+  });
+  return {lo, hi, pybind11::bytes(out)};
+}
+
 // ``count`` float32 values from their byte-shuffled float16 bytes (the inverse of pack_half)
 void unpack_half_into(const pybind11::bytes& raw, int64_t count, float* block) {
   char* data = nullptr;
@@ -1074,6 +1142,7 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("decode_half", &decode_half);
   m.def("frame_from_values", &frame_from_values);
   m.def("pack_half", &pack_half);
+  m.def("pack_active", &pack_active);
   m.def("unpack_half", &unpack_half);
   m.def("encode_half", &encode_half);
   m.def("region_weights", &region_weights);
