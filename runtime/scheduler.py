@@ -30,6 +30,7 @@ from sphgraph.graph.model import STATE_NODE
 from sphgraph.graph.plan import Plan
 from sphgraph.graph.validate import Ref
 from sphgraph.nodes.errors import InputMismatch, NodeError, NumericalError, OutputConflict
+from sphgraph.runtime.collector import frozen_heap
 from sphgraph.runtime.context import Context
 from sphgraph.runtime.devices import synchronize
 from sphgraph.runtime.errors import InternalError, ResourceError
@@ -139,7 +140,7 @@ class Scheduler:
             self._call(nid, values, {})
         state = {name: None if init is None else self._lookup(init, values, {})
                  for name, (init, _) in g.state.items()}
-        t, steps = self._clock(state), 0
+        t = self._clock(state)
         # the end is reached within a nanosecond (the logs' time resolution): an end time a
         # fraction of a nanosecond past the last landing (a frame time k / fps against an
         # end read back from a log in whole nanoseconds) would otherwise force a sub-ns step,
@@ -148,6 +149,23 @@ class Scheduler:
         if self.plan.step and not g.state:
             raise NodeError(self.plan.step[0], "runs every step but the graph declares no state")
         ctx.phase = "step"
+        # what is alive now stays out of the garbage collector's passes (runtime.collector)
+        with frozen_heap():
+            state, t, steps = self._loop(state, values, t, tol)
+        ctx.next_stop = math.inf
+        ctx.phase = "observe"
+        observe_values = dict(values)
+        for nid in self.plan.observe:
+            self._call(nid, observe_values, state)
+        return RunResult(steps=steps, time=t, wall_s=time.perf_counter() - t_start, state=state,
+                         node_seconds=dict(self.node_seconds), node_calls=dict(self.node_calls))
+
+    def _loop(self, state: dict, values: dict, t: float,
+              tol: float) -> tuple[dict, float, int]:
+        """The step phase: every step node once a step until the clock reaches the end time
+        (or ``max_steps``), the graph's state replaced after each; the last state, its time and
+        the steps taken."""
+        ctx, g, steps = self.ctx, self.graph, 0
         while self.plan.step and t < ctx.end_time - tol and \
                 (self.max_steps is None or steps < self.max_steps):
             ctx.step = steps
@@ -165,13 +183,7 @@ class Scheduler:
             if self.on_step:
                 self.on_step(t_new, steps, t_new - t)
             t = t_new
-        ctx.next_stop = math.inf
-        ctx.phase = "observe"
-        observe_values = dict(values)
-        for nid in self.plan.observe:
-            self._call(nid, observe_values, state)
-        return RunResult(steps=steps, time=t, wall_s=time.perf_counter() - t_start, state=state,
-                         node_seconds=dict(self.node_seconds), node_calls=dict(self.node_calls))
+        return state, t, steps
 
     def finish(self) -> None:
         """Always called (also after an error): nodes flush what they hold."""

@@ -97,3 +97,55 @@ def test_an_end_a_fraction_of_a_nanosecond_past_a_frame_takes_no_sub_ns_step(tmp
     assert res.steps == len(dts) > k // 5
     assert min(dts) >= 1e-8
     assert abs(res.time - frame) < 1e-12
+
+
+class Cycle(Node):
+    """Makes a reference cycle each step and notes whether the collector holds frozen
+    objects then."""
+    type_name = "toy.cycle"
+    inputs = {"clock": Port("Clock")}
+    is_sink = True
+
+    def run(self, ctx, clock):
+        import gc
+        import weakref
+
+        class Ring:
+            pass
+        a, b = Ring(), Ring()
+        a.other, b.other = b, a
+        self.rings = [*getattr(self, "rings", []), weakref.ref(a)]
+        self.frozen = [*getattr(self, "frozen", []), (ctx.phase, gc.get_freeze_count() > 0)]
+        return {}
+
+
+def _cycle_plan():
+    spec = graph_from_dict({
+        "nodes": [{"id": "start", "type": "toy.start"}, {"id": "tick", "type": "toy.tick"},
+                  {"id": "ring", "type": "toy.cycle"}],
+        "edges": [{"from": "state.clock", "to": "tick.clock"},
+                  {"from": "state.clock", "to": "ring.clock"}],
+        "state": {"clock": {"init": "start.clock", "next": "tick.clock"}}})
+    return make_plan(validate(spec, Registry([Start, Tick, Cycle])))
+
+
+def test_the_step_loop_freezes_what_lives_before_it_and_still_collects_its_garbage(
+        monkeypatch):
+    """During the step phase the objects alive before it are frozen out of the garbage
+    collector's passes (runtime.collector), and unfrozen after; a reference cycle made in a
+    step is still collected; SPHGRAPH_GC_FREEZE=0 leaves the collector alone."""
+    import gc
+    plan = _cycle_plan()
+    ctx = Context(device=torch.device("cpu"), seed=0, output=NullOutput(), end_time=1.0)
+    assert gc.get_freeze_count() == 0
+    Scheduler(plan, ctx).run()
+    ring = plan.graph.nodes["ring"]
+    assert ring.frozen == [("step", True)] * 4 + [("observe", False)]
+    assert gc.get_freeze_count() == 0
+    gc.collect()
+    assert all(r() is None for r in ring.rings)       # the cycles made in the loop are gone
+    monkeypatch.setenv("SPHGRAPH_GC_FREEZE", "0")
+    plan = _cycle_plan()
+    Scheduler(plan, Context(device=torch.device("cpu"), seed=0, output=NullOutput(),
+                            end_time=1.0)).run()
+    assert plan.graph.nodes["ring"].frozen == [("step", False)] * 4 + [("observe", False)]
