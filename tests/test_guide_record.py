@@ -68,8 +68,16 @@ def test_an_attached_frame_decodes_to_the_float16_fields_bit_for_bit(native_on, 
     assert torch.equal(got_f.view(torch.int32), rounded.view(torch.int32))
     assert torch.equal(got_f.view(torch.int32), old_f.view(torch.int32))
     assert torch.equal(got_r, old_r) and bool(got_r.abs().max() > 0)
-    # compressed: the packed values are smaller than the 8 bytes a cell's four float16 take
-    assert len(data) < 8 * 14 * 6 * 7
+    # compressed: a smooth field's packed values (a Gaussian blob, as the smoothed fields
+    # are) take well under the 8 bytes a cell's four float16 do
+    c = torch.stack(torch.meshgrid(*[torch.arange(n, dtype=torch.float32) for n in SHAPE],
+                                   indexing="ij"))
+    blob = torch.exp(-((c - torch.tensor([10.0, 3.0, 8.0]).view(3, 1, 1, 1)) ** 2).sum(0) / 8.0)
+    smooth = torch.stack([blob, 0.3 * blob, -0.2 * blob, 0.1 * blob])
+    smooth[smooth.abs() < 1e-4] = 0.0
+    m, data = guide_record(0.01, 3, 0.045, GRID, Block(smooth), "/guide/0")
+    (i0, j0, k0), (i1, j1, k1) = m["box"]
+    assert len(data) < 0.7 * 8 * (i1 - i0) * (j1 - j0) * (k1 - k0)
 
 
 def test_the_message_is_valid_against_its_registered_schema():

@@ -53,7 +53,11 @@ GUIDE_SCHEMA_NAME = "sphgraph.control.Guide"
 ENCODING = "float16-le-base64"                       # values in the message (earlier files)
 ATTACHED = "float16-le-shuffled-zstd-attachment"     # values in an MCAP attachment
 ATTACHMENT_MEDIA_TYPE = "application/zstd"
-ZSTD_LEVEL = 1        # as small as level 3 on these frames (2.0x) at half the time
+# zstd's fast level -3: on the obstacle preview's frames (0.81 MB of shuffled float16 each)
+# 1.88x smaller, compressed in 0.86 ms and read back in 0.37 ms, against level 1's 2.02x,
+# 1.58 and 0.67 ms and level 3's 2.07x, 3.0 and 0.98 ms (2-core AMD EPYC VM): the preview
+# writes one frame every 10 ms of simulated time and the guided run reads each once
+ZSTD_LEVEL = -3
 
 _VEC3 = {"type": "array", "items": {"type": "number"}, "minItems": 3, "maxItems": 3}
 GUIDE_SCHEMA = {
