@@ -9,9 +9,16 @@ dam break's preview (0-0.6 s, 2-core AMD EPYC VM): one full pass inside the loop
 2.0 s run. ``gc.freeze()`` moves every object alive when the loop starts to a permanent
 generation that no pass visits (the standard library's advice for long-lived processes);
 garbage made during the loop is collected as before, and the loop's end unfreezes what it
-froze. Nothing stays alive longer than it would: what was alive at the start is held by the
-run (its nodes, their inputs, the imported modules) until the loop ends anyway.
+froze.
 
+What the freeze holds back: reference cycles that are already garbage when the loop starts
+are freed only after it. The young generations are collected just before freezing (a fraction
+of a millisecond), which takes the set-up's own cycles; a cycle that reached the oldest
+generation would have waited for the next full pass anyway (a full collection before the
+freeze would cost what the freeze saves: 0.17 s).
+
+The freeze is process-wide, so it is taken on the main thread only: a run started on another
+thread (the studio's first frame) leaves the collector alone, and no run unfreezes another's.
 ``SPHGRAPH_GC_FREEZE=0`` leaves the collector as it is.
 """
 from __future__ import annotations
@@ -19,17 +26,21 @@ from __future__ import annotations
 import contextlib
 import gc
 import os
+import threading
 from typing import Iterator
 
 
 @contextlib.contextmanager
 def frozen_heap() -> Iterator[None]:
     """Freeze the objects alive now out of the collector's passes until the block ends (module
-    docstring). With the collector disabled, or inside another freeze, it does nothing."""
+    docstring). Off the main thread, with the collector disabled, or inside another freeze,
+    it does nothing."""
     if os.environ.get("SPHGRAPH_GC_FREEZE", "1") == "0" or not gc.isenabled() \
-            or gc.get_freeze_count() > 0:
+            or gc.get_freeze_count() > 0 \
+            or threading.current_thread() is not threading.main_thread():
         yield
         return
+    gc.collect(1)
     gc.freeze()
     try:
         yield

@@ -2,7 +2,8 @@
 
 Both implement ``nodes.io.RunOutput``.  MCAP layout written by ``McapOutput``:
 
-* header profile ``""`` (no well-known profile applies), library ``sphgraph/<ver>; mcap-python/<ver>``;
+* header profile ``""`` (no well-known profile applies), library
+  ``sphgraph/<ver>; mcap-python/<ver>``;
 * chunked, zstd-compressed, chunks of about ``chunk_size`` (1 MiB) uncompressed, with message
   indexes, chunk indexes, statistics, repeated schemas/channels and summary offsets;
 * one channel per topic, message encoding ``json``; schema encoding ``jsonschema``, schema data
@@ -123,9 +124,12 @@ def _orjson_default(obj: Any) -> Any:
     :func:`_json_default`."""
     if hasattr(obj, "detach"):  # torch.Tensor
         obj = obj.detach().cpu().numpy()
-    if isinstance(obj, np.ndarray) and obj.ndim > 0 and obj.dtype.kind in "fiub":
+    if type(obj) is np.ndarray and obj.ndim > 0 and obj.dtype.kind in "fiub":
+        # (a masked array, whose masked values tolist writes as null, is not an ndarray here)
         if obj.dtype.kind == "f" and obj.dtype != np.float64:
             obj = obj.astype(np.float64)
+        elif not obj.dtype.isnative:           # orjson reads native byte order only
+            obj = obj.astype(obj.dtype.newbyteorder("="))
         return orjson.Fragment(orjson.dumps(np.ascontiguousarray(obj),
                                             option=orjson.OPT_SERIALIZE_NUMPY))
     return _json_default(obj)
@@ -425,7 +429,8 @@ class McapOutput:
             raise ValueError(f"table name must be a non-empty string, got {name!r}")
         for pure in (PurePosixPath(name), PureWindowsPath(name)):
             if pure.is_absolute() or pure.anchor or ".." in pure.parts:
-                raise ValueError(f"table name {name!r} must be a relative path inside the run directory")
+                raise ValueError(f"table name {name!r} must be a relative path inside the "
+                                 "run directory")
         path = self.directory / name
         if path.resolve() == self.path.resolve():
             raise ValueError(f"table name {name!r} clashes with the MCAP file")

@@ -53,7 +53,8 @@ def test_front_error_against_the_reference_itself_is_zero():
     assert e["front_points"] == len(MARTIN_MOYCE_SQUARE)
     assert e["front_rms"] == pytest.approx(0.0, abs=1e-12)
     shifted = front_errors([(t, x + 0.01) for t, x in series], a, g)   # Z + 0.1 everywhere
-    assert shifted["front_rms"] == pytest.approx(0.1) and shifted["front_bias"] == pytest.approx(0.1)
+    assert shifted["front_rms"] == pytest.approx(0.1)
+    assert shifted["front_bias"] == pytest.approx(0.1)
     assert pareto_front([(1, 5), (2, 3), (3, 4), (4, 1)]) == [(1, 5), (2, 3), (4, 1)]
 
 

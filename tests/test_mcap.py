@@ -29,7 +29,8 @@ from sphgraph.nodes.schemas import (
 from sphgraph.runtime.mcap_output import McapOutput, NullOutput
 from sphgraph.runtime.mcap_read import McapReadError, read_messages, read_metadata, summary
 
-FRONT_SCHEMA = scalar_series_schema("sphgraph.FrontPosition", {"time": "number", "x_front": "number"})
+FRONT_SCHEMA = scalar_series_schema("sphgraph.FrontPosition",
+                                    {"time": "number", "x_front": "number"})
 META = {
     "graph": json.dumps({"nodes": [{"id": "sim", "type": "WCSPH"}]}),
     "versions": "sphgraph 0.1.0; torch 2.x",
@@ -63,7 +64,8 @@ def written(tmp_path):
             fields = _cloud(rng, 30_000)  # ~640 KB of base64 each -> several 1 MiB chunks
             fields["x"][: len(special)] = special
             # alternate numpy and torch inputs
-            msg_fields = fields if i % 2 else {k: torch.from_numpy(v.copy()) for k, v in fields.items()}
+            msg_fields = fields if i % 2 else {k: torch.from_numpy(v.copy())
+                                               for k, v in fields.items()}
             particles.write(t, pointcloud_message(t, msg_fields))
             clouds.append(fields)
             times.append(t)
@@ -247,7 +249,8 @@ def test_channel_registration_rules(tmp_path):
         )
     with open(tmp_path / "run.mcap", "rb") as f:
         summ = make_reader(f).get_summary()
-        assert sorted(s.name for s in summ.schemas.values()) == ["foxglove.PointCloud", "foxglove.SceneUpdate"]
+        assert sorted(s.name for s in summ.schemas.values()) == ["foxglove.PointCloud",
+                                                                 "foxglove.SceneUpdate"]
     (_, t, msg), = read_messages(tmp_path / "run.mcap", "/c")
     assert t == 0.25
     sphere = msg["entities"][0]["spheres"][0]
@@ -307,7 +310,9 @@ def test_tensors_and_arrays_are_written_as_their_lists():
     values = {"f32": f32, "f64": f32.double() / 3.0, "f16": f32[:20].half(),
               "b": f32[:, 0] > 0, "i": torch.arange(-5, 5), "u8": torch.arange(4).byte(),
               "view": f32[::3, 1:], "t": f32.t(), "empty": torch.zeros(0, 3),
-              "scalar": torch.tensor(2.5), "np32": f32.numpy()[:4], "npf": np.float64(0.1)}
+              "scalar": torch.tensor(2.5), "np32": f32.numpy()[:4], "npf": np.float64(0.1),
+              "big_endian": np.arange(6, dtype=">i4"), "big_endian_f": np.ones(3, dtype=">f8"),
+              "masked": np.ma.masked_array([1.0, 2.0, 3.0], mask=[False, True, False])}
     as_lists = {k: (v.tolist() if hasattr(v, "tolist") else v) for k, v in values.items()}
     assert encode_json(values) == encode_json(as_lists)
     back = json.loads(encode_json(values))
@@ -410,7 +415,8 @@ def test_pointcloud_message_validation_and_decode_float64():
         buf[16 * i: 16 * i + 8] = xs[i:i + 1].astype("<f8").tobytes()
         buf[16 * i + 8: 16 * i + 12] = ys[i:i + 1].astype("<f4").tobytes()
     msg = {"point_stride": 16, "data": base64.b64encode(bytes(buf)).decode(),
-           "fields": [{"name": "x", "offset": 0, "type": FLOAT64}, {"name": "y", "offset": 8, "type": FLOAT32}]}
+           "fields": [{"name": "x", "offset": 0, "type": FLOAT64},
+                      {"name": "y", "offset": 8, "type": FLOAT32}]}
     dec = decode_pointcloud(msg)
     assert dec["x"].dtype == np.float64 and dec["x"].tolist() == xs.tolist()
     assert dec["y"].dtype == np.float32 and dec["y"].tolist() == ys.tolist()

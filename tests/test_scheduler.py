@@ -100,8 +100,8 @@ def test_an_end_a_fraction_of_a_nanosecond_past_a_frame_takes_no_sub_ns_step(tmp
 
 
 class Cycle(Node):
-    """Makes a reference cycle each step and notes whether the collector holds frozen
-    objects then."""
+    """Makes a reference cycle each step, collects, and notes whether the collector holds
+    frozen objects then and whether the previous step's cycle is gone."""
     type_name = "toy.cycle"
     inputs = {"clock": Port("Clock")}
     is_sink = True
@@ -112,6 +112,9 @@ class Cycle(Node):
 
         class Ring:
             pass
+        gc.collect()
+        self.freed = [*getattr(self, "freed", []),
+                      all(r() is None for r in getattr(self, "rings", []))]
         a, b = Ring(), Ring()
         a.other, b.other = b, a
         self.rings = [*getattr(self, "rings", []), weakref.ref(a)]
@@ -119,33 +122,37 @@ class Cycle(Node):
         return {}
 
 
-def _cycle_plan():
+def _cycle_run(end_time=1.0):
     spec = graph_from_dict({
         "nodes": [{"id": "start", "type": "toy.start"}, {"id": "tick", "type": "toy.tick"},
                   {"id": "ring", "type": "toy.cycle"}],
         "edges": [{"from": "state.clock", "to": "tick.clock"},
                   {"from": "state.clock", "to": "ring.clock"}],
         "state": {"clock": {"init": "start.clock", "next": "tick.clock"}}})
-    return make_plan(validate(spec, Registry([Start, Tick, Cycle])))
+    plan = make_plan(validate(spec, Registry([Start, Tick, Cycle])))
+    Scheduler(plan, Context(device=torch.device("cpu"), seed=0, output=NullOutput(),
+                            end_time=end_time)).run()
+    return plan.graph.nodes["ring"]
 
 
 def test_the_step_loop_freezes_what_lives_before_it_and_still_collects_its_garbage(
         monkeypatch):
     """During the step phase the objects alive before it are frozen out of the garbage
     collector's passes (runtime.collector), and unfrozen after; a reference cycle made in a
-    step is still collected; SPHGRAPH_GC_FREEZE=0 leaves the collector alone."""
+    step is collected in the next (it is not frozen); SPHGRAPH_GC_FREEZE=0, or a run on
+    another thread than the main one, leaves the collector alone."""
     import gc
-    plan = _cycle_plan()
-    ctx = Context(device=torch.device("cpu"), seed=0, output=NullOutput(), end_time=1.0)
+    import threading
     assert gc.get_freeze_count() == 0
-    Scheduler(plan, ctx).run()
-    ring = plan.graph.nodes["ring"]
+    ring = _cycle_run()
     assert ring.frozen == [("step", True)] * 4 + [("observe", False)]
+    assert ring.freed == [True] * 5           # each step's cycle gone by the next call
     assert gc.get_freeze_count() == 0
-    gc.collect()
-    assert all(r() is None for r in ring.rings)       # the cycles made in the loop are gone
     monkeypatch.setenv("SPHGRAPH_GC_FREEZE", "0")
-    plan = _cycle_plan()
-    Scheduler(plan, Context(device=torch.device("cpu"), seed=0, output=NullOutput(),
-                            end_time=1.0)).run()
-    assert plan.graph.nodes["ring"].frozen == [("step", False)] * 4 + [("observe", False)]
+    assert _cycle_run().frozen == [("step", False)] * 4 + [("observe", False)]
+    monkeypatch.delenv("SPHGRAPH_GC_FREEZE")
+    seen = {}
+    worker = threading.Thread(target=lambda: seen.update(ring=_cycle_run()))
+    worker.start()
+    worker.join()
+    assert seen["ring"].frozen == [("step", False)] * 4 + [("observe", False)]

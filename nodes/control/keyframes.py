@@ -4,7 +4,8 @@ One message (schema ``sphgraph.control.Keyframe``, JSON) per recorded LR step::
 
     {"time": t, "step": n, "count": K,
      "x": [[x, y, z], ...], "radius": [...], "weight": [...],
-     "d1": [[...], ...], "d2": [[...], ...], "sparse": [false, ...], "sigma_factor": 0.5, "advect": false}
+     "d1": [[...], ...], "d2": [[...], ...], "sparse": [false, ...], "sigma_factor": 0.5,
+     "advect": false}
 
 A :class:`KeyframeTrack` holds a whole file's keyframes as tensors, for the matcher and blender.
 """

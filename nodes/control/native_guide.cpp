@@ -704,25 +704,31 @@ std::tuple<Tensor, double> guide_velocity(Tensor lr, std::vector<int64_t> lr_sta
     const float* P = psi.data_ptr<float>();
     const Taps1 tx(e.lo[0], e.hi[0], factor, m[0]), ty(e.lo[1], e.hi[1], factor, m[1]),
         tz(e.lo[2], e.hi[2], factor, m[2]);
-    // every coarse row interpolated along z to the fine z cells: wz0 psi[z0] + wz1 psi[z1]
-    std::vector<float> zrows(m[0] * m[1] * es[2]);
-    at::parallel_for(0, m[0] * m[1], grain(4 * es[2]), [&](int64_t rb, int64_t re) {
+    // the coarse rows the block's cells read (the taps' indices rise with the cell), each
+    // interpolated along z to the fine z cells once: wz0 psi[z0] + wz1 psi[z1]
+    const int64_t x0 = tx.i0.front(), y0 = ty.i0.front();
+    const int64_t rx = tx.i1.back() - x0 + 1, ry = ty.i1.back() - y0 + 1;
+    std::vector<float> zrows(rx * ry * es[2]);
+    at::parallel_for(0, rx * ry, grain(4 * es[2]), [&](int64_t rb, int64_t re) {
       for (int64_t row = rb; row < re; ++row) {
-        const float* src = P + row * m[2];
+        const float* src = P + ((x0 + row / ry) * m[1] + y0 + row % ry) * m[2];
         float* out = zrows.data() + row * es[2];
         for (int64_t k = 0; k < es[2]; ++k)
           out[k] = (1.0f - tz.w1[k]) * src[tz.i0[k]] + tz.w1[k] * src[tz.i1[k]];
       }
     });
+    auto zrow = [&](int64_t x, int64_t y) {
+      return zrows.data() + ((x - x0) * ry + y - y0) * es[2];
+    };
     at::parallel_for(0, es[0], grain(12 * es[1] * es[2]), [&](int64_t pb, int64_t pe) {
       for (int64_t i = pb; i < pe; ++i)
         for (int64_t j = 0; j < es[1]; ++j) {
           const int64_t xs[2] = {tx.i0[i], tx.i1[i]}, ys[2] = {ty.i0[j], ty.i1[j]};
           const float wx[2] = {1.0f - tx.w1[i], tx.w1[i]}, wy[2] = {1.0f - ty.w1[j], ty.w1[j]};
-          const float* __restrict r00 = zrows.data() + (xs[0] * m[1] + ys[0]) * es[2];
-          const float* __restrict r01 = zrows.data() + (xs[0] * m[1] + ys[1]) * es[2];
-          const float* __restrict r10 = zrows.data() + (xs[1] * m[1] + ys[0]) * es[2];
-          const float* __restrict r11 = zrows.data() + (xs[1] * m[1] + ys[1]) * es[2];
+          const float* __restrict r00 = zrow(xs[0], ys[0]);
+          const float* __restrict r01 = zrow(xs[0], ys[1]);
+          const float* __restrict r10 = zrow(xs[1], ys[0]);
+          const float* __restrict r11 = zrow(xs[1], ys[1]);
           float* __restrict out = fine.data() + (i * es[1] + j) * es[2];
           for (int64_t k = 0; k < es[2]; ++k) {
             float acc = 0.0f;
