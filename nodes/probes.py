@@ -230,6 +230,9 @@ class WaterHeight(SeriesProbe):
         return row
 
 
+BRUTE_PAIRS = 1 << 22   # sensors x particles up to which the sensors' search is brute force
+
+
 def sensor_pressure(p: Particles, pressure: torch.Tensor, points: torch.Tensor,
                     min_occupancy: float) -> tuple[torch.Tensor, torch.Tensor]:
     """(pressure, occupancy) at ``points`` (K, 3): the Shepard-normalised SPH interpolation of
@@ -239,7 +242,11 @@ def sensor_pressure(p: Particles, pressure: torch.Tensor, points: torch.Tensor,
     if p.n == 0:
         return torch.zeros(k, dtype=torch.float64), torch.zeros(k, dtype=torch.float64)
     x = p.x.detach().to(points.device)
-    i, j = radius_pairs(points.to(x.dtype), x, p.support)
+    # a few sensors against the particles: every distance at once (the same pairs in the
+    # same order as the cell list, which would first bin all particles: 1.5-1.8 ms a sample
+    # for the obstacle preview's 7 128 against 0.1 ms); the cell list beyond BRUTE_PAIRS
+    backend = "brute" if k * x.shape[0] <= BRUTE_PAIRS else "cell_list"
+    i, j = radius_pairs(points.to(x.dtype), x, p.support, backend=backend)
     r2 = ((points[i].double() - x[j].double()) ** 2).sum(1)
     w = poly6(r2, p.support) * (p.mass / p.rest_density)
     occupancy = torch.zeros(k, dtype=torch.float64).index_add_(0, i, w)

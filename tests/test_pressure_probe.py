@@ -100,3 +100,18 @@ def test_sensor_parameters_are_checked():
         PressureProbe.Params(points=[(0, 0, 0), (1, 1, 1)], names=["a"])
     with pytest.raises(ValueError, match="distinct"):
         PressureProbe.Params(points=[(0, 0, 0), (1, 1, 1)], names=["a", "a"])
+
+
+def test_the_sensors_brute_force_search_reads_what_the_cell_list_reads(monkeypatch):
+    """A few sensors search the particles by brute force (every distance at once); beyond
+    BRUTE_PAIRS sensor-particle pairs by the cell list: the same pairs in the same order, so
+    the same values bit for bit, on and off the lattice, wet and dry."""
+    import sphgraph.nodes.probes as probes
+    g = torch.Generator().manual_seed(5)
+    points = (torch.rand(40, 3, generator=g, dtype=torch.float64) * 0.3 - 0.05).tolist()
+    field = torch.randn(P.n, generator=g) * 1e3
+    brute = read(field, points)
+    monkeypatch.setattr(probes, "BRUTE_PAIRS", 0)
+    cells = read(field, points)
+    assert torch.equal(brute[0], cells[0]) and torch.equal(brute[1], cells[1])
+    assert bool((brute[1] == 0).any()) and bool((brute[1] > 0.5).any())   # dry and wet ones
