@@ -37,9 +37,19 @@ def fields(seed, lo=(3, 0, 5), hi=(17, 6, 12)):
     return f
 
 
-@pytest.mark.parametrize("count", [0, 1, 7, 10_001])
+@pytest.mark.parametrize("count", [0, 1, 7, 10_001, 1_000_003])
 def test_packed_float16_bytes_are_numpys_bit_for_bit(count, monkeypatch):
-    f = torch.randn(count, generator=torch.Generator().manual_seed(count)) * 100.0
+    """float16 rounding (by the CPU's conversion instruction where it has one) as numpy's:
+    ties to even, subnormals, overflow to inf, -0; the largest case over a million float32
+    bit patterns of every exponent float16 can round to (and beyond it), NaN left out."""
+    g = torch.Generator().manual_seed(count)
+    f = torch.randn(count, generator=g) * 100.0
+    if count > 1000:
+        bits = torch.randint(0x2F000000, 0x47FFFFFF, (count,), generator=g, dtype=torch.int64)
+        sign = torch.randint(0, 2, (count,), generator=g, dtype=torch.int64) << 31
+        f = (bits | sign).to(torch.int32).view(torch.float32)
+        ties = torch.arange(1, 2048, dtype=torch.float32) * 2 ** -11 + 1.0 + 2 ** -12
+        f[:ties.numel()] = ties                      # half-way between float16 neighbours
     if count > 5:
         f[:5] = torch.tensor([-0.0, 6e-8, 65504.0, 70000.0, 1.0 + 2 ** -11])
     native = pack_half(f)

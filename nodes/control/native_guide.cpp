@@ -28,6 +28,10 @@
 #include <cmath>
 #include <vector>
 
+#if defined(__x86_64__) && defined(__GNUC__)
+#include <immintrin.h>
+#endif
+
 namespace {
 
 using torch::Tensor;
@@ -981,6 +985,35 @@ std::tuple<Tensor, Tensor> frame_from_values(Tensor values, std::vector<int64_t>
   return {f, rate};
 }
 
+// float16 bits of n float32 values, rounded to nearest even as c10::Half rounds them. On an
+// x86 CPU with F16C (every one since 2012) by its conversion instruction, four at a time,
+// about ten times faster than c10::Half's arithmetic; a NaN then takes c10::Half's bits (the
+// instruction keeps the payload's top bits, c10::Half writes a canonical quiet NaN). Elsewhere
+// c10::Half.
+#if defined(__x86_64__) && defined(__GNUC__)
+__attribute__((target("f16c"))) void to_half_f16c(const float* x, uint16_t* h, int64_t n) {
+  int64_t i = 0;
+  for (; i + 4 <= n; i += 4) {
+    const __m128i v = _mm_cvtps_ph(_mm_loadu_ps(x + i), _MM_FROUND_TO_NEAREST_INT);
+    _mm_storel_epi64(reinterpret_cast<__m128i*>(h + i), v);
+  }
+  for (; i < n; ++i) h[i] = c10::Half(x[i]).x;
+}
+#endif
+
+void to_half(const float* x, uint16_t* h, int64_t n) {
+#if defined(__x86_64__) && defined(__GNUC__)
+  static const bool f16c = __builtin_cpu_supports("f16c");
+  if (f16c) {
+    to_half_f16c(x, h, n);
+    for (int64_t i = 0; i < n; ++i)
+      if (std::isnan(x[i])) h[i] = c10::Half(x[i]).x;
+    return;
+  }
+#endif
+  for (int64_t i = 0; i < n; ++i) h[i] = c10::Half(x[i]).x;
+}
+
 // float16 little-endian values of f (float32, C order), byte-shuffled: every value's low
 // byte, then every value's high byte (the sign, exponent and top mantissa bits vary slowly
 // over a smooth field: zstd compresses them well). The /guide record's attached encoding.
@@ -991,10 +1024,11 @@ pybind11::bytes pack_half(Tensor f) {
   const float* x = f.data_ptr<float>();
   std::string out(2 * n, '\0');
   at::parallel_for(0, n, 8192, [&](int64_t b, int64_t e) {
+    std::vector<uint16_t> h(e - b);
+    to_half(x + b, h.data(), e - b);
     for (int64_t i = b; i < e; ++i) {
-      const uint16_t h = c10::Half(x[i]).x;
-      out[i] = static_cast<char>(h & 0xff);
-      out[n + i] = static_cast<char>(h >> 8);
+      out[i] = static_cast<char>(h[i - b] & 0xff);
+      out[n + i] = static_cast<char>(h[i - b] >> 8);
     }
   });
   return pybind11::bytes(out);
@@ -1004,7 +1038,7 @@ pybind11::bytes pack_half(Tensor f) {
 // cells holding every cell where some field is not +0 once rounded to float16 (its bits, so
 // that a -0 is kept: guide_track.active_box) and the fields over that box as pack_half packs
 // them; ([0, 0, 0], [0, 0, 0], no bytes) when there is no such cell. One conversion to float16
-// for both, instead of torch's for the box and pack_half's for the values.
+// (to_half) for both, instead of torch's for the box and pack_half's for the values.
 std::tuple<std::vector<int64_t>, std::vector<int64_t>, pybind11::bytes> pack_active(Tensor f) {
   TORCH_CHECK(f.dim() == 4 && f.scalar_type() == torch::kFloat && f.device().is_cpu(),
               "f: (C, n0, n1, n2) float32 on the CPU");
@@ -1013,6 +1047,9 @@ std::tuple<std::vector<int64_t>, std::vector<int64_t>, pybind11::bytes> pack_act
   const int64_t n = n0 * n1 * n2;
   const float* x = f.data_ptr<float>();
   std::vector<uint16_t> bits(C * n);
+  at::parallel_for(0, C * n, 16384, [&](int64_t b, int64_t e) {
+    to_half(x + b, bits.data() + b, e - b);
+  });
   // per x plane the j and k range of its held cells: (j_lo, j_hi, k_lo, k_hi), j_hi < 0: none
   std::vector<std::array<int64_t, 4>> plane(n0);
   at::parallel_for(0, n0, grain(4 * C * n1 * n2), [&](int64_t b, int64_t e) {
@@ -1022,11 +1059,7 @@ std::tuple<std::vector<int64_t>, std::vector<int64_t>, pybind11::bytes> pack_act
         for (int64_t k = 0; k < n2; ++k) {
           const int64_t c = (i * n1 + j) * n2 + k;
           bool held = false;
-          for (int64_t ch = 0; ch < C; ++ch) {
-            const uint16_t h = c10::Half(x[ch * n + c]).x;
-            bits[ch * n + c] = h;
-            held = held || h != 0;
-          }
+          for (int64_t ch = 0; ch < C; ++ch) held = held || bits[ch * n + c] != 0;
           if (held) {
             r[0] = std::min(r[0], j);
             r[1] = std::max(r[1], j);
