@@ -617,6 +617,16 @@ struct Taps1 {
   }
 };
 
+// d psi / d axis at cell c by torch.gradient's rule: central differences inside, one-sided
+// at the grid's faces, 0 along an axis of one cell
+inline float gradient_at(const float* psi, int64_t c, int64_t i, int64_t len, int64_t stride,
+                         float cell) {
+  if (len < 2) return 0.0f;
+  if (i == 0) return (psi[c + stride] - psi[c]) / cell;
+  if (i == len - 1) return (psi[c] - psi[c - stride]) / cell;
+  return (psi[c + stride] - psi[c - stride]) / (2.0f * cell);
+}
+
 // d psi / d axis over a row of cells from the rows of psi before (lo) and after (hi) them
 // along the axis: (hi - lo) / span, span the cell (one-sided, at the grid's faces) or twice it
 // (central), as torch.gradient
@@ -771,13 +781,8 @@ std::tuple<Tensor, double> guide_velocity(Tensor lr, std::vector<int64_t> lr_sta
           else if (at_ij[a] == n[a] - 1) gradient_across(row - d, row, gx[a], b[2], fcell);
           else gradient_across(row - d, row + d, gx[a], b[2], two_cells);
         }
-        if (n[2] >= 2)
-          for (int64_t bk = 0; bk < b[2]; ++bk) {
-            const int64_t k = k0 + bk;
-            if (k == 0) g2[bk] = (row[bk + 1] - row[bk]) / fcell;
-            else if (k == n[2] - 1) g2[bk] = (row[bk] - row[bk - 1]) / fcell;
-            else g2[bk] = (row[bk + 1] - row[bk - 1]) / two_cells;
-          }
+        for (int64_t bk = 0; bk < b[2]; ++bk)
+          g2[bk] = gradient_at(row, bk, k0 + bk, n[2], 1, fcell);
       }
       load_row(LV, i, j, n[2], lrow.data());
       velocity_row(g0, g1, g2, lrow.data() + k0, n[2], H + q, hcells, W + c, S + c, D + q,
@@ -790,16 +795,6 @@ std::tuple<Tensor, double> guide_velocity(Tensor lr, std::vector<int64_t> lr_sta
   float largest = 0.0f;
   for (const float v : plane_largest) largest = std::max(largest, v);
   return {dv, static_cast<double>(largest)};
-}
-
-// d psi / d axis at cell c by torch.gradient's rule: central differences inside, one-sided
-// at the grid's faces, 0 along an axis of one cell
-inline float gradient_at(const float* psi, int64_t c, int64_t i, int64_t len, int64_t stride,
-                         float cell) {
-  if (len < 2) return 0.0f;
-  if (i == 0) return (psi[c + stride] - psi[c]) / cell;
-  if (i == len - 1) return (psi[c] - psi[c - stride]) / cell;
-  return (psi[c + stride] - psi[c - stride]) / (2.0f * cell);
 }
 
 // The guide's fields (4, nx, ny, nz) between two frames (guide_track.GuideTrack.at): phi by

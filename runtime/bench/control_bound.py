@@ -236,6 +236,15 @@ def control_bound(demo: str | Path, h: Sequence[float] = DEFAULT_H, rate: int = 
     }
 
 
+def verdict(name: str, ratio: float, reading: str) -> str:
+    """One reading of the divergence criterion for the table: what the re-run measures, and
+    whether the uncontrolled HR run is DIVERGES times as far from the preview as it."""
+    holds = ratio >= DIVERGES
+    return (f"uncontrolled HR / {name}: {ratio:.1f}x ({'>=' if holds else 'under'} "
+            f"{DIVERGES:g}x: {'diverges with resolution' if holds else 'does not diverge'} "
+            f"against {reading})")
+
+
 def format_table(report: dict) -> str:
     """The report as a short table: distance and ratio to the uncontrolled run per row."""
     def row(name, r):
@@ -246,12 +255,6 @@ def format_table(report: dict) -> str:
     lines += [row(d, r) for d, r in report["runs"].items()]
     lines += [row(f"oracle h={k} s_LR", o) for k, o in report["oracle"].items()]
     lines.append(row("preview re-run", {"distance": report["preview_rerun_distance"]}))
-    def verdict(name: str, ratio: float, reading: str) -> str:
-        """One reading of the criterion: what the re-run measures, and whether it holds."""
-        holds = ratio >= DIVERGES
-        return (f"uncontrolled HR / {name}: {ratio:.1f}x ({'>=' if holds else 'under'} "
-                f"{DIVERGES:g}x: {'diverges with resolution' if holds else 'does not diverge'} "
-                f"against {reading})")
     ratio = report.get("uncontrolled_over_rerun")
     if ratio is not None:
         lines.append(verdict("preview re-run", ratio, "its sensitivity to the step sequence"))
@@ -260,7 +263,8 @@ def format_table(report: dict) -> str:
                          {"distance": report["preview_jitter_distance"]}))
         jr = report.get("uncontrolled_over_jitter")
         if jr is not None:
-            lines.append(verdict("jittered preview", jr, "its sensitivity to rounding, the re-run noise"))
+            lines.append(verdict("jittered preview", jr,
+                                 "its sensitivity to rounding, the re-run noise"))
     return "\n".join(lines)
 
 
