@@ -11,7 +11,7 @@ pair kernels warn with it and fall back to torch.
 
 This module depends on nothing else of sphgraph: the extensions are declared here as data
 (:data:`NEIGHBOUR_SEARCH`, :data:`PAIR_KERNELS`, :data:`GUIDE_KERNELS`,
-:data:`MATCH_KERNELS`), and the modules that
+:data:`MATCH_KERNELS`, :data:`SOLID_KERNELS`), and the modules that
 use them import them. ``python -m sphgraph.nodes.native_build`` compiles them all now
 (scripts/setup.sh runs it).
 """
@@ -189,6 +189,8 @@ GUIDE_KERNELS = Extension("sphgraph_native_guide", _HERE / "control" / "native_g
                           "native guide-grid kernels")
 MATCH_KERNELS = Extension("sphgraph_native_match", _HERE / "control" / "native_match.cpp",
                           "native match-point kernels")
+SOLID_KERNELS = Extension("sphgraph_native_solids", _HERE / "native_solids.cpp",
+                          "native box-collision kernels")
 
 
 def build_all() -> int:
@@ -197,7 +199,7 @@ def build_all() -> int:
     pays the first build). Exit status 0 either way: the pure-torch paths serve without them."""
     import time
     t0 = time.perf_counter()
-    for ext in (NEIGHBOUR_SEARCH, PAIR_KERNELS, GUIDE_KERNELS, MATCH_KERNELS):
+    for ext in (NEIGHBOUR_SEARCH, PAIR_KERNELS, GUIDE_KERNELS, MATCH_KERNELS, SOLID_KERNELS):
         ext.load()
         state = "ready" if ext.module is not None else f"unavailable ({ext.error})"
         print(f"{ext.what}: {state} ({time.perf_counter() - t0:.0f} s)")

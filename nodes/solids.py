@@ -18,12 +18,19 @@ in as another subclass (signed distance, closest surface point and normal); the 
 ``collide`` projects by the signed distance along its gradient, which is exact for particles
 that do not cross the solid in one step, and a subclass that can test the straight path of a
 step (as :class:`BoxSolid` does) catches those too.
+
+The boxes' collisions run on the CPU as native kernels (``native_solids.cpp``: one pass over
+the particles, the torch bodies' arithmetic bit for bit; ``SPHGRAPH_NATIVE=0`` or no compiler:
+the torch bodies, :func:`clamp_to_box_torch` and :meth:`BoxSolid.collide_torch`).
 """
 from __future__ import annotations
 
 from dataclasses import dataclass
 
 import torch
+
+from sphgraph.nodes import native_pairs
+from sphgraph.nodes.native_build import SOLID_KERNELS
 
 Vec3 = tuple[float, float, float]
 
@@ -58,9 +65,26 @@ def _box_tensors(lo: Vec3, hi: Vec3, like: torch.Tensor):
             torch.tensor(hi, dtype=like.dtype, device=like.device))
 
 
+def native_kernels(*tensors: torch.Tensor):
+    """The compiled box-collision kernels when ``tensors`` are CPU float32 or float64 tensors
+    of one dtype and ``SPHGRAPH_NATIVE`` is not ``0``; else None (the torch bodies run)."""
+    if not native_pairs.enabled() or tensors[0].dtype not in (torch.float32, torch.float64) \
+            or any(t.device.type != "cpu" or t.dtype != tensors[0].dtype for t in tensors):
+        return None
+    return SOLID_KERNELS.module_or_warn("the torch path for the box collisions")
+
+
 def clamp_to_box(x: torch.Tensor, v: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor):
     """Positions clamped into [lo, hi] axis by axis; the velocity component out of the box is
-    removed on every clamped axis."""
+    removed on every clamped axis (the native kernel on the CPU)."""
+    ext = native_kernels(x, v, lo, hi)
+    if ext is not None:
+        return tuple(ext.clamp_to_box(x, v, lo, hi))
+    return clamp_to_box_torch(x, v, lo, hi)
+
+
+def clamp_to_box_torch(x: torch.Tensor, v: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor):
+    """:func:`clamp_to_box` by tensor operations (any device; the native kernel's reference)."""
     below, above = x < lo, x > hi
     x = torch.where(below, lo, torch.where(above, hi, x))
     v = torch.where(below, v.clamp_min(0.0), torch.where(above, v.clamp_max(0.0), v))
@@ -114,9 +138,22 @@ class BoxSolid(Solid):
         """Exact for any step length: a particle whose straight path x_old -> x enters the box
         (grown by ``margin``) stops where it enters, on that face, and loses its velocity
         component into the face (the slab test of Kay & Kajiya 1986, "Ray tracing complex
-        scenes", SIGGRAPH). A particle already inside at x_old leaves by the nearest face."""
+        scenes", SIGGRAPH). A particle already inside at x_old leaves by the nearest face. On
+        the CPU the native kernel (the same arithmetic, bit for bit), else
+        :meth:`collide_torch`."""
         lo, hi = _box_tensors(self.lo, self.hi, x)
         lo, hi = lo - margin, hi + margin
+        ext = native_kernels(x, x_old, v)
+        if ext is not None:
+            return tuple(ext.box_solid_collide(x_old, x, v, lo, hi))
+        return self._collide_torch(x_old, x, v, lo, hi)
+
+    def collide_torch(self, x_old, x, v, margin):
+        """:meth:`collide` by tensor operations (any device; the native kernel's reference)."""
+        lo, hi = _box_tensors(self.lo, self.hi, x)
+        return self._collide_torch(x_old, x, v, lo - margin, hi + margin)
+
+    def _collide_torch(self, x_old, x, v, lo, hi):
         d = x - x_old
         inside_new = ((x > lo) & (x < hi)).all(-1)
         crosses = ((torch.minimum(x_old, x) < hi) & (torch.maximum(x_old, x) > lo)).all(-1)
