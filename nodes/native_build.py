@@ -72,14 +72,40 @@ def ensure_ninja_on_path() -> None:
             return
 
 
+_LOCAL_INCLUDE = re.compile(r'^\s*#\s*include\s+"([^"]+)"', re.MULTILINE)
+
+
+def source_files(source: Path) -> list[Path]:
+    """``source`` and the headers of the package it includes by ``#include "name"`` (next to
+    the file that includes them, recursively), each once, in the order first met: what a
+    build is compiled from."""
+    seen: list[Path] = []
+    todo = [Path(source)]
+    while todo:
+        f = todo.pop(0)
+        if f in seen:
+            continue
+        seen.append(f)
+        for name in _LOCAL_INCLUDE.findall(f.read_text(errors="replace")):
+            included = f.parent / name
+            if not included.is_file():
+                raise FileNotFoundError(f"{included} (included by {f.name}) is missing from "
+                                        "the installed package")
+            todo.append(included)
+    return seen
+
+
 def build_directory(name: str, source: Path) -> Path:
     """Where the build of ``name`` from ``source`` lives: a folder of torch's extensions root
     (``$TORCH_EXTENSIONS_DIR``, default ``~/.cache/torch_extensions``) named for the digest of
-    the source, the flags and the torch and Python versions, so that two checkouts or versions
-    never share (or rebuild) one build."""
+    the source and the headers it includes (:func:`source_files`), the flags and the torch and
+    Python versions, so that two checkouts or versions never share (or rebuild) one build."""
     import torch
     from torch.utils import cpp_extension
-    h = hashlib.sha256(Path(source).read_bytes())
+    first, *headers = source_files(Path(source))
+    h = hashlib.sha256(first.read_bytes())
+    for part in headers:
+        h.update(part.name.encode() + b"\0" + part.read_bytes())
     h.update(repr((CFLAGS, LDFLAGS, torch.__version__, sys.version_info[:2])).encode())
     root = os.environ.get("TORCH_EXTENSIONS_DIR") or cpp_extension.get_default_build_root()
     return Path(root) / f"{name}_{h.hexdigest()[:16]}"

@@ -451,3 +451,25 @@ def test_a_killed_builders_lock_never_stops_the_next_process():
     finally:
         for lock in stale:
             lock.unlink(missing_ok=True)
+
+
+def test_a_builds_folder_is_named_for_its_source_and_the_headers_it_includes(tmp_path,
+                                                                            monkeypatch):
+    """An extension whose source includes headers of the package (the guide's kernels) is
+    rebuilt when any of them changes: they are digested with it; a missing header is one clear
+    error naming it."""
+    from sphgraph.nodes.native_build import GUIDE_KERNELS, build_directory, source_files
+    names = [f.name for f in source_files(GUIDE_KERNELS.source)]
+    assert names[0] == "native_guide.cpp" and {"guide_solve.h", "guide_common.h"} <= set(names)
+    monkeypatch.setenv("TORCH_EXTENSIONS_DIR", str(tmp_path / "builds"))
+    (tmp_path / "a.cpp").write_text('#include "b.h"\nint f() { return g(); }\n')
+    (tmp_path / "b.h").write_text('#pragma once\n#include "c.h"\n')
+    (tmp_path / "c.h").write_text("inline int g() { return 1; }\n")
+    assert [f.name for f in source_files(tmp_path / "a.cpp")] == ["a.cpp", "b.h", "c.h"]
+    before = build_directory("x", tmp_path / "a.cpp")
+    (tmp_path / "c.h").write_text("inline int g() { return 2; }\n")
+    after = build_directory("x", tmp_path / "a.cpp")
+    assert before != after and before.parent == after.parent
+    (tmp_path / "c.h").unlink()
+    with pytest.raises(FileNotFoundError, match=r"c\.h \(included by b\.h\)"):
+        build_directory("x", tmp_path / "a.cpp")

@@ -31,6 +31,8 @@ def test_wheel_holds_one_namespace_and_the_graphs(wheel):
     assert tops == {"sphgraph"}
     for must in ("sphgraph/__init__.py", "sphgraph/graph/validate.py",
                  "sphgraph/nodes/native_pairs.cpp", "sphgraph/nodes/search/native_cell_list.cpp",
+                 "sphgraph/nodes/native_solids.cpp", "sphgraph/nodes/control/native_guide.cpp",
+                 "sphgraph/nodes/control/guide_solve.h", "sphgraph/nodes/control/guide_common.h",
                  "sphgraph/runtime/cli.py", "sphgraph/runtime/sweep/task.py",
                  "sphgraph/graphs/dam_break.json",
                  "sphgraph/graphs/splash_preview.json", "sphgraph/graphs/meshes/bunny.ply"):

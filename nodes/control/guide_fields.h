@@ -1,0 +1,269 @@
+// The guide's grid fields (guide_grid.py): the particles' deposit as cubes, the separable
+// Gaussian smoothing, the trilinear sampling at the particles, and the match points' region
+// weights W and S on the grid.
+#pragma once
+
+#include "guide_common.h"
+
+namespace {
+
+// (4, nx, ny, nz): phi and M of particles deposited as cubes of side w cells by their exact
+// overlaps with the cells (GuideGrid.deposit's float32 operations in its order: per particle,
+// its K^3 cells in C order, so every cell's sum is the torch path's index_add_ order; the two
+// halves of the particles on two threads, their grids added). x: (N, 3)
+// float32, already clamped inside the walls; lo: the grid's corner; v: (N, 3) float32.
+// `box` (empty: the whole grid): (i0, j0, k0, n0, n1, n2), the grid's cells i0 .. i0 + n0 - 1
+// (and so on) that every particle's cube lies in; the result is then those cells alone,
+// (4, n0, n1, n2), the same values (the same arithmetic in grid coordinates; the adds of a
+// zero weight, which the whole grid puts on its edge cells, go to the box's edge cells: the
+// box lies in the grid, so clamping to it clamps to the grid too).
+Tensor deposit(Tensor x, Tensor v, std::vector<double> lo, double cell, double w,
+               std::vector<int64_t> shape, std::vector<int64_t> box) {
+  TORCH_CHECK(x.dim() == 2 && x.size(1) == 3 && v.sizes() == x.sizes(), "x, v: (N, 3)");
+  TORCH_CHECK(x.scalar_type() == torch::kFloat && v.scalar_type() == torch::kFloat, "float32");
+  TORCH_CHECK(lo.size() == 3 && shape.size() == 3, "lo and shape: three values");
+  if (box.empty()) box = {0, 0, 0, shape[0], shape[1], shape[2]};
+  TORCH_CHECK(box.size() == 6, "box: (i0, j0, k0, n0, n1, n2)");
+  for (int a = 0; a < 3; ++a)
+    TORCH_CHECK(box[a] >= 0 && box[3 + a] >= 1 && box[a] + box[3 + a] <= shape[a],
+                "box: cells outside the grid");
+  x = x.contiguous();
+  v = v.contiguous();
+  const int64_t N = x.size(0), cells = box[3] * box[4] * box[5];
+  const int64_t b_lo[3] = {box[0], box[1], box[2]};
+  const int64_t b_hi[3] = {box[0] + box[3] - 1, box[1] + box[4] - 1, box[2] + box[5] - 1};
+  const int K = static_cast<int>(std::ceil(w)) + 1;
+  Tensor out = torch::empty({4, box[3], box[4], box[5]}, x.options());
+  const float* X = x.data_ptr<float>();
+  const float* V = v.data_ptr<float>();
+  const float fcell = static_cast<float>(cell), fw = static_cast<float>(w);
+  const float half_w = static_cast<float>(0.5 * w);
+  const float flo[3] = {static_cast<float>(lo[0]), static_cast<float>(lo[1]),
+                        static_cast<float>(lo[2])};
+  // the particles in two fixed halves, each into its own grid, then summed: the same result at
+  // any thread count (GuideGrid.deposit_torch sums the same halves)
+  // (each zeroed by the thread that fills it; the sum written by both threads)
+  Tensor second = torch::empty_like(out);
+  float* const half_grids[2] = {out.data_ptr<float>(), second.data_ptr<float>()};
+  const int64_t bounds[3] = {0, N / 2, N};
+  at::parallel_for(0, 2, 1, [&](int64_t hb, int64_t he) {
+  for (int64_t half = hb; half < he; ++half) {
+  float* o = half_grids[half];
+  std::fill(o, o + 4 * cells, 0.0f);
+  std::vector<float> ov(3 * K);
+  std::vector<int64_t> id(3 * K);
+  for (int64_t p = bounds[half]; p < bounds[half + 1]; ++p) {
+    for (int a = 0; a < 3; ++a) {
+      const float u = (X[3 * p + a] - flo[a]) / fcell - half_w;
+      const float first = std::floor(u);
+      for (int k = 0; k < K; ++k) {
+        const float c = first + static_cast<float>(k);
+        float ol = std::min(u + fw, c + 1.0f) - std::max(u, c);
+        ol = ol > 0.0f ? ol : 0.0f;
+        const int64_t i = static_cast<int64_t>(c);
+        const bool inside = i >= 0 && i < shape[a];
+        ov[a * K + k] = ol * (inside ? 1.0f : 0.0f);
+        id[a * K + k] = std::min(std::max<int64_t>(i, b_lo[a]), b_hi[a]) - b_lo[a];
+      }
+    }
+    // a cell the cube does not overlap along some axis would add a zero (+-0 to a sum that
+    // starts at +0 and so never is -0: nothing), so it is skipped
+    const float vals[4] = {1.0f, V[3 * p], V[3 * p + 1], V[3 * p + 2]};
+    for (int kx = 0; kx < K; ++kx) {
+      if (ov[kx] == 0.0f) continue;
+      for (int ky = 0; ky < K; ++ky) {
+        if (ov[K + ky] == 0.0f) continue;
+        for (int kz = 0; kz < K; ++kz) {
+          if (ov[2 * K + kz] == 0.0f) continue;
+          const int64_t flat = (id[kx] * box[4] + id[K + ky]) * box[5] + id[2 * K + kz];
+          const float wt = (ov[kx] * ov[K + ky]) * ov[2 * K + kz];
+          for (int ch = 0; ch < 4; ++ch) o[ch * cells + flat] += wt * vals[ch];
+        }
+      }
+    }
+  }
+  }
+  });
+  float* O = half_grids[0];
+  const float* S2 = half_grids[1];
+  at::parallel_for(0, 4 * cells, 16384, [&](int64_t b, int64_t e) {
+    for (int64_t q = b; q < e; ++q) O[q] += S2[q];
+  });
+  return out;
+}
+
+// K * f for fields f (C, nx, ny, nz): the taps g (2r + 1, normalised, symmetric) along x, then
+// y, then z, zero beyond the grid (GuideGrid.smooth's three grouped convolutions; each output
+// sums its taps in tap order, so it differs from conv3d's by float32 rounding only).
+Tensor smooth(Tensor f, Tensor taps) {
+  TORCH_CHECK(f.dim() == 4 && f.scalar_type() == torch::kFloat && f.device().is_cpu(),
+              "f: (C, nx, ny, nz) float32 on the CPU");
+  TORCH_CHECK(taps.dim() == 1 && taps.size(0) % 2 == 1 && taps.scalar_type() == torch::kFloat,
+              "taps: an odd number of float32 values");
+  taps = taps.contiguous();
+  const int64_t r = taps.size(0) / 2;
+  const float* g = taps.data_ptr<float>();
+  const int64_t C = f.size(0), n[3] = {f.size(1), f.size(2), f.size(3)};
+  f = f.contiguous();
+  // x: f -> a, y: a -> b, z: b -> a (the input is never written)
+  Tensor a = torch::empty_like(f), b = torch::empty_like(f);
+  const float* passes_in[3] = {f.data_ptr<float>(), a.data_ptr<float>(), b.data_ptr<float>()};
+  float* passes_out[3] = {a.data_ptr<float>(), b.data_ptr<float>(), a.data_ptr<float>()};
+  for (int axis = 0; axis < 3; ++axis) {
+    const float* in = passes_in[axis];
+    float* out = passes_out[axis];
+    const int64_t len = n[axis];
+    if (axis < 2) {
+      // out[o, p, :] = sum_t g[t] in[o, p + t - r, :], the inner rows contiguous
+      const int64_t inner = axis == 0 ? n[1] * n[2] : n[2];
+      const int64_t outer = axis == 0 ? C : C * n[0];
+      at::parallel_for(0, outer * len, grain(inner * (2 * r + 1)), [&](int64_t b, int64_t e) {
+        for (int64_t row = b; row < e; ++row) {
+          const int64_t o = row / len, p = row % len;
+          float* __restrict dp = out + (o * len + p) * inner;
+          std::fill(dp, dp + inner, 0.0f);
+          const int64_t t0 = std::max<int64_t>(0, r - p);
+          const int64_t t1 = std::min<int64_t>(2 * r, r + (len - 1 - p));
+          for (int64_t t = t0; t <= t1; ++t) {
+            const float gt = g[t];
+            const float* __restrict sp = in + (o * len + p + t - r) * inner;
+            for (int64_t q = 0; q < inner; ++q) dp[q] += gt * sp[q];
+          }
+        }
+      });
+    } else {
+      // each z line copied between r zeros on either side
+      const int64_t lines = C * n[0] * n[1];
+      // (each output's taps added in tap order, from zero: a sum per output, the taps in the
+      // outer loop so that the outputs are added to side by side)
+      at::parallel_for(0, lines, grain(len * (2 * r + 1)), [&](int64_t b, int64_t e) {
+        std::vector<float> line(len + 2 * r, 0.0f);
+        for (int64_t l = b; l < e; ++l) {
+          std::copy(in + l * len, in + (l + 1) * len, line.begin() + r);
+          float* __restrict dp = out + l * len;
+          const float* __restrict lp = line.data();
+          std::fill(dp, dp + len, 0.0f);
+          for (int64_t t = 0; t <= 2 * r; ++t) {
+            const float gt = g[t];
+            for (int64_t p = 0; p < len; ++p) dp[p] += gt * lp[p + t];
+          }
+        }
+      });
+    }
+  }
+  return a;
+}
+
+// (N, C): fields f (C, nx, ny, nz) at points x (N, 3) by trilinear interpolation between the
+// cell centres lo + (i + 1/2) cell, zero beyond the outermost centres' neighbours (a corner
+// outside the grid adds nothing): GuideGrid.sample's grid_sample (align_corners, zeros),
+// float32 rounding apart.
+Tensor sample(Tensor f, Tensor x, std::vector<double> lo, double cell) {
+  TORCH_CHECK(f.dim() == 4 && f.scalar_type() == torch::kFloat && f.device().is_cpu(),
+              "f: (C, nx, ny, nz) float32 on the CPU");
+  TORCH_CHECK(x.dim() == 2 && x.size(1) == 3 && x.scalar_type() == torch::kFloat,
+              "x: (N, 3) float32");
+  TORCH_CHECK(lo.size() == 3, "lo: three values");
+  f = f.contiguous();
+  x = x.contiguous();
+  const int64_t C = f.size(0), N = x.size(0), n[3] = {f.size(1), f.size(2), f.size(3)};
+  const int64_t cells = n[0] * n[1] * n[2];
+  Tensor out = torch::zeros({N, C}, f.options());
+  float* o = out.data_ptr<float>();
+  const float* F = f.data_ptr<float>();
+  const float* X = x.data_ptr<float>();
+  const float fcell = static_cast<float>(cell);
+  float first[3];
+  for (int a = 0; a < 3; ++a) first[a] = static_cast<float>(lo[a] + 0.5 * cell);
+  at::parallel_for(0, N, grain(8 * C), [&](int64_t b, int64_t e) {
+  for (int64_t p = b; p < e; ++p) {
+    int64_t i0[3];
+    float w1[3];
+    for (int a = 0; a < 3; ++a) {
+      const float u = n[a] > 1 ? (X[3 * p + a] - first[a]) / fcell : 0.0f;
+      const float fl = std::floor(u);
+      i0[a] = static_cast<int64_t>(fl);
+      w1[a] = u - fl;
+    }
+    float* op = o + p * C;
+    for (int dx = 0; dx < 2; ++dx) {
+      const int64_t i = i0[0] + dx;
+      if (i < 0 || i >= n[0]) continue;
+      const float wx = dx ? w1[0] : 1.0f - w1[0];
+      for (int dy = 0; dy < 2; ++dy) {
+        const int64_t j = i0[1] + dy;
+        if (j < 0 || j >= n[1]) continue;
+        const float wy = dy ? w1[1] : 1.0f - w1[1];
+        for (int dz = 0; dz < 2; ++dz) {
+          const int64_t k = i0[2] + dz;
+          if (k < 0 || k >= n[2]) continue;
+          const float wt = (wx * wy) * (dz ? w1[2] : 1.0f - w1[2]);
+          const int64_t c = (i * n[1] + j) * n[2] + k;
+          for (int64_t ch = 0; ch < C; ++ch) op[ch] += wt * F[ch * cells + c];
+        }
+      }
+    }
+  }
+  });
+  return out;
+}
+
+// (2, nx, ny, nz) float32: W and S of the match points (x (K, 3), radius (K), weight (K), all
+// float32) on the cell-centred grid (guide_grid.region_weights: for every point, over the cells
+// whose float32 centre lies within its radius, the smoothstep of (R - r) / min(R / 2, cell)
+// times its weight, the largest over the points; in float64, as the torch body). One pass over
+// each point's box of cells instead of a radius search with Gaussian weights.
+Tensor region_weights(Tensor x, Tensor radius, Tensor weight, std::vector<double> lo,
+                      double cell, std::vector<int64_t> shape) {
+  TORCH_CHECK(x.dim() == 2 && x.size(1) == 3 && radius.numel() == x.size(0) &&
+              weight.numel() == x.size(0), "x: (K, 3), radius and weight: (K,)");
+  TORCH_CHECK(x.scalar_type() == torch::kFloat && radius.scalar_type() == torch::kFloat &&
+              weight.scalar_type() == torch::kFloat, "float32");
+  TORCH_CHECK(lo.size() == 3 && shape.size() == 3, "lo and shape: three values");
+  x = x.contiguous();
+  radius = radius.contiguous();
+  weight = weight.contiguous();
+  const int64_t K = x.size(0), cells = shape[0] * shape[1] * shape[2];
+  std::vector<double> W(cells, 0.0), S(cells, 0.0);
+  const float *X = x.data_ptr<float>(), *R = radius.data_ptr<float>();
+  const float* M = weight.data_ptr<float>();
+  // the float32 cell centres along each axis, as GuideGrid.centres rounds them
+  std::vector<double> centre[3];
+  for (int a = 0; a < 3; ++a)
+    for (int64_t i = 0; i < shape[a]; ++i)
+      centre[a].push_back(static_cast<float>(lo[a] + (static_cast<double>(i) + 0.5) * cell));
+  for (int64_t k = 0; k < K; ++k) {
+    const double rk = R[k], wk = M[k], band = std::min(rk * 0.5, cell);
+    int64_t first[3], last[3];
+    for (int a = 0; a < 3; ++a) {
+      const double c = X[3 * k + a];
+      first[a] = std::max<int64_t>(0, static_cast<int64_t>(std::floor((c - rk - lo[a]) / cell
+                                                                        - 0.5)));
+      last[a] = std::min<int64_t>(shape[a] - 1,
+                                  static_cast<int64_t>(std::ceil((c + rk - lo[a]) / cell - 0.5)));
+    }
+    for (int64_t i = first[0]; i <= last[0]; ++i)
+      for (int64_t j = first[1]; j <= last[1]; ++j)
+        for (int64_t l = first[2]; l <= last[2]; ++l) {
+          const double dx = centre[0][i] - static_cast<double>(X[3 * k]);
+          const double dy = centre[1][j] - static_cast<double>(X[3 * k + 1]);
+          const double dz = centre[2][l] - static_cast<double>(X[3 * k + 2]);
+          const double d2 = (dx * dx + dy * dy) + dz * dz;
+          if (!(d2 < rk * rk)) continue;
+          double b = std::min(std::max((rk - std::sqrt(d2)) / band, 0.0), 1.0);
+          b = b * b * (3.0 - 2.0 * b);
+          const int64_t c = (i * shape[1] + j) * shape[2] + l;
+          W[c] = std::max(W[c], b * wk);
+          S[c] = std::max(S[c], wk > 0 ? b : 0.0);
+        }
+  }
+  Tensor out = torch::empty({2, shape[0], shape[1], shape[2]}, torch::kFloat);
+  float* o = out.data_ptr<float>();
+  for (int64_t c = 0; c < cells; ++c) {
+    o[c] = static_cast<float>(W[c]);
+    o[cells + c] = static_cast<float>(S[c]);
+  }
+  return out;
+}
+
+}  // namespace
