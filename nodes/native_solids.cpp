@@ -68,14 +68,15 @@ std::tuple<Tensor, Tensor> clamp_to_box(Tensor x, Tensor v, Tensor lo, Tensor hi
     const scalar_t* H = hi.data_ptr<scalar_t>();
     scalar_t* XO = xo.data_ptr<scalar_t>();
     scalar_t* VO = vo.data_ptr<scalar_t>();
-    at::parallel_for(0, 3 * n, 8192, [&](int64_t b, int64_t e) {
-      for (int64_t q = b; q < e; ++q) {
-        const int a = static_cast<int>(q % 3);
-        const scalar_t xq = X[q], vq = V[q];
-        const bool below = xq < L[a], above = xq > H[a];
-        XO[q] = below ? L[a] : (above ? H[a] : xq);
-        VO[q] = below ? clamp_min0(vq) : (above ? clamp_max0(vq) : vq);
-      }
+    at::parallel_for(0, n, 4096, [&](int64_t b, int64_t e) {
+      for (int64_t p = b; p < e; ++p)
+        for (int a = 0; a < 3; ++a) {
+          const int64_t q = 3 * p + a;
+          const scalar_t xq = X[q], vq = V[q];
+          const bool below = xq < L[a], above = xq > H[a];
+          XO[q] = below ? L[a] : (above ? H[a] : xq);
+          VO[q] = below ? clamp_min0(vq) : (above ? clamp_max0(vq) : vq);
+        }
     });
   });
   return {xo, vo};

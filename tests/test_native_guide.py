@@ -78,6 +78,32 @@ def test_fields_over_the_particles_box_are_the_whole_grids_bit_for_bit(ext, spac
         assert not bool(want[:, ~inside].any())
 
 
+@pytest.mark.parametrize("walls", [WALLS, None])
+@pytest.mark.parametrize("where", ["middle", "beyond", "outside", "everywhere", "none"])
+def test_the_one_call_deposit_is_the_walls_box_and_deposit_in_steps(ext, walls, where):
+    """fields_block's one native call (deposit_reach) gives the block the three steps gave:
+    the positions moved inside the walls, their reach box (Python's arithmetic) and the
+    deposit over it, smoothed; the same cells and values bit for bit, for fluid in the middle,
+    partly or wholly beyond the grid, everywhere, or no particles at all."""
+    grid = GuideGrid((0.0, 0.0, 0.0), 0.0227, (72, 18, 26), 0.045, walls)
+    g = torch.Generator().manual_seed(11)
+    n = 0 if where == "none" else 3000
+    lo, size = {"middle": ((0.6, 0.1, 0.2), (0.3, 0.15, 0.2)),
+                "beyond": ((1.4, 0.3, -0.05), (0.4, 0.2, 0.2)),
+                "outside": ((2.0, 0.1, 0.1), (0.2, 0.1, 0.1)),
+                "everywhere": ((-0.02, -0.02, -0.02), (1.7, 0.45, 0.64)),
+                "none": ((0.0, 0.0, 0.0), (1.0, 1.0, 1.0))}[where]
+    x = torch.tensor(lo) + torch.rand(n, 3, generator=g) * torch.tensor(size)
+    v = torch.randn(n, 3, generator=g)
+    for spacing in (0.032258, 0.045454):
+        xd = grid._inside_walls(x, spacing)
+        box = grid.reach_box(xd, spacing, inside=True)
+        want = grid.smooth(grid._deposit(xd, v, spacing, box))
+        got = grid.fields_block(x, v, spacing)
+        assert got.start == ((0, 0, 0) if box is None else tuple(box[0]))
+        assert torch.equal(got.values, want)
+
+
 def test_native_deposit_of_no_particles_is_zero(ext):
     grid = GuideGrid((0.0, 0.0, 0.0), 0.01, (4, 5, 6), 0.01, None)
     got = grid.deposit(torch.zeros(0, 3), torch.zeros(0, 3), 0.01)

@@ -17,8 +17,23 @@ namespace {
 // (4, n0, n1, n2), the same values (the same arithmetic in grid coordinates; the adds of a
 // zero weight, which the whole grid puts on its edge cells, go to the box's edge cells: the
 // box lies in the grid, so clamping to it clamps to the grid too).
+// torch.maximum(torch.minimum(x, hi), lo) of one value: a NaN stays NaN
+inline float inside_walls(float x, float lo, float hi) {
+  const float m = std::isnan(x) ? x : (x < hi ? x : hi);
+  return std::isnan(m) ? m : (m > lo ? m : lo);
+}
+
+// deposit of positions moved inside the walls first when ``walls`` (lo[3], hi[3]) is given
+Tensor deposit_inside(Tensor x, Tensor v, std::vector<double> lo, double cell, double w,
+                      std::vector<int64_t> shape, std::vector<int64_t> box, const float* walls);
+
 Tensor deposit(Tensor x, Tensor v, std::vector<double> lo, double cell, double w,
                std::vector<int64_t> shape, std::vector<int64_t> box) {
+  return deposit_inside(x, v, lo, cell, w, shape, box, nullptr);
+}
+
+Tensor deposit_inside(Tensor x, Tensor v, std::vector<double> lo, double cell, double w,
+                      std::vector<int64_t> shape, std::vector<int64_t> box, const float* walls) {
   TORCH_CHECK(x.dim() == 2 && x.size(1) == 3 && v.sizes() == x.sizes(), "x, v: (N, 3)");
   TORCH_CHECK(x.scalar_type() == torch::kFloat && v.scalar_type() == torch::kFloat, "float32");
   TORCH_CHECK(lo.size() == 3 && shape.size() == 3, "lo and shape: three values");
@@ -54,7 +69,8 @@ Tensor deposit(Tensor x, Tensor v, std::vector<double> lo, double cell, double w
   std::vector<int64_t> id(3 * K);
   for (int64_t p = bounds[half]; p < bounds[half + 1]; ++p) {
     for (int a = 0; a < 3; ++a) {
-      const float u = (X[3 * p + a] - flo[a]) / fcell - half_w;
+      const float xa = walls ? inside_walls(X[3 * p + a], walls[a], walls[3 + a]) : X[3 * p + a];
+      const float u = (xa - flo[a]) / fcell - half_w;
       const float first = std::floor(u);
       for (int k = 0; k < K; ++k) {
         const float c = first + static_cast<float>(k);
@@ -90,6 +106,87 @@ Tensor deposit(Tensor x, Tensor v, std::vector<double> lo, double cell, double w
     for (int64_t q = b; q < e; ++q) O[q] += S2[q];
   });
   return out;
+}
+
+// The HR run's deposit of one update in one call (GuideGrid.fields_block): the positions x
+// (N, 3) float32 moved inside the walls (``bounds``: (2, 3) float32, the walls' faces less half
+// a cube, as GuideGrid._inside_walls computes them; empty: no walls), the box of cells their
+// cubes and the smoothing's ``reach`` (cells) touch with a cell of rounding each way
+// (GuideGrid.reach_box's double arithmetic on the positions' float32 extremes), and the
+// deposit over that box. Returns (fields, start): start empty when the box is the whole grid
+// (or there are no particles, or none reach the grid), and the fields then the whole grid's.
+// The same values as those three steps in torch and Python, without their passes over the
+// particles and their host read.
+std::tuple<Tensor, std::vector<int64_t>> deposit_reach(Tensor x, Tensor v, std::vector<double> lo,
+                                                        double cell, double w,
+                                                        std::vector<int64_t> shape,
+                                                        Tensor bounds, int64_t reach) {
+  TORCH_CHECK(x.dim() == 2 && x.size(1) == 3 && x.scalar_type() == torch::kFloat,
+              "x: (N, 3) float32");
+  TORCH_CHECK(lo.size() == 3 && shape.size() == 3, "lo and shape: three values");
+  TORCH_CHECK(bounds.numel() == 0 || (bounds.numel() == 6 &&
+                                      bounds.scalar_type() == torch::kFloat),
+              "bounds: (2, 3) float32 or empty");
+  x = x.contiguous();
+  const int64_t n = x.size(0);
+  const float* walls = nullptr;
+  if (bounds.numel() == 6) {
+    bounds = bounds.contiguous();
+    walls = bounds.data_ptr<float>();
+  }
+  std::vector<int64_t> box;
+  if (n > 0) {
+    // the extremes per axis of the positions inside the walls: the walls' clamp of the raw
+    // extremes (the clamp is monotonic), these taken 24 values (8 particles) at a time, lane
+    // by lane, so that the loop vectorises; a NaN anywhere is an error, as the Python steps'
+    // floor of a NaN extreme was
+    const float* X = x.data_ptr<float>();
+    const int64_t m = 3 * n, body = m / 24 * 24;
+    float lane_lo[24], lane_hi[24];
+    for (int j = 0; j < 24; ++j) lane_lo[j] = lane_hi[j] = X[j % 3];
+    int nan = 0;
+    for (int64_t i = 0; i < body; i += 24)
+      for (int j = 0; j < 24; ++j) {
+        const float d = X[i + j];
+        lane_lo[j] = d < lane_lo[j] ? d : lane_lo[j];
+        lane_hi[j] = d > lane_hi[j] ? d : lane_hi[j];
+        nan |= d != d;
+      }
+    float mn[3] = {X[0], X[1], X[2]}, mx[3] = {X[0], X[1], X[2]};
+    for (int j = 0; j < 24; ++j) {
+      mn[j % 3] = std::min(mn[j % 3], lane_lo[j]);
+      mx[j % 3] = std::max(mx[j % 3], lane_hi[j]);
+    }
+    for (int64_t i = body; i < m; ++i) {
+      mn[i % 3] = std::min(mn[i % 3], X[i]);
+      mx[i % 3] = std::max(mx[i % 3], X[i]);
+      nan |= X[i] != X[i];
+    }
+    TORCH_CHECK(!nan && std::isfinite(mn[0] + mn[1] + mn[2] + mx[0] + mx[1] + mx[2]),
+                "x: not finite");
+    if (walls)
+      for (int a = 0; a < 3; ++a) {
+        mn[a] = inside_walls(mn[a], walls[a], walls[3 + a]);
+        mx[a] = inside_walls(mx[a], walls[a], walls[3 + a]);
+      }
+    std::vector<int64_t> start(3), size(3);
+    bool whole = true, none = false;
+    for (int a = 0; a < 3; ++a) {
+      const double lo_x = static_cast<double>(mn[a]), hi_x = static_cast<double>(mx[a]);
+      int64_t c0 = static_cast<int64_t>(std::floor((lo_x - lo[a]) / cell - 0.5 * w)) - 1 - reach;
+      int64_t c1 = static_cast<int64_t>(std::floor((hi_x - lo[a]) / cell + 0.5 * w)) + 1 + reach;
+      c0 = std::max<int64_t>(c0, 0);
+      c1 = std::min<int64_t>(c1, shape[a] - 1);
+      if (c1 < c0) none = true;
+      start[a] = c0;
+      size[a] = c1 - c0 + 1;
+      whole = whole && size[a] == shape[a];
+    }
+    if (!none && !whole) box = {start[0], start[1], start[2], size[0], size[1], size[2]};
+  }
+  Tensor out = deposit_inside(x, v, lo, cell, w, shape, box, walls);
+  return {out, box.empty() ? std::vector<int64_t>{} : std::vector<int64_t>(box.begin(),
+                                                                           box.begin() + 3)};
 }
 
 // K * f for fields f (C, nx, ny, nz): the taps g (2r + 1, normalised, symmetric) along x, then

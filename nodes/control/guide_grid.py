@@ -134,14 +134,26 @@ class GuideGrid:
 
     def _inside_walls(self, x: torch.Tensor, spacing: float) -> torch.Tensor:
         """Positions (float32) with every cube moved inside the walls, when they are known."""
-        f32 = torch.float32
-        xd = x.to(f32)
+        xd = x.to(torch.float32)
         if self.walls is not None:
-            half = 0.5 * spacing
-            lo = torch.tensor(self.walls[0], dtype=f32, device=x.device) + half
-            hi = torch.tensor(self.walls[1], dtype=f32, device=x.device) - half
+            lo, hi = self._wall_bounds(spacing, x.device)
             xd = torch.maximum(torch.minimum(xd, hi), lo)
         return xd
+
+    def _wall_bounds(self, spacing: float, device="cpu") -> torch.Tensor:
+        """(2, 3) float32: the walls' faces less half a cube of side ``spacing``, the bounds
+        inside which a cube's centre keeps the cube inside the walls (empty: no walls)."""
+        f32 = torch.float32
+        if self.walls is None:
+            return torch.empty(0, dtype=f32, device=device)
+        half = 0.5 * spacing
+        return torch.stack([torch.tensor(self.walls[0], dtype=f32, device=device) + half,
+                            torch.tensor(self.walls[1], dtype=f32, device=device) - half])
+
+    @property
+    def reach_cells(self) -> int:
+        """The smoothing taps' radius r = ceil(TRUNCATE sigma / cell), in cells."""
+        return int(math.ceil(TRUNCATE * self.sigma / self.cell))
 
     def deposit_torch(self, xd: torch.Tensor, v: torch.Tensor, spacing: float) -> torch.Tensor:
         """:meth:`deposit` as torch operations, of positions already inside the walls (any
@@ -180,7 +192,7 @@ class GuideGrid:
     def taps(self, device) -> torch.Tensor:
         """The smoothing's 2 r + 1 normalised Gaussian taps (float64), r = ceil(3 sigma /
         cell)."""
-        r = int(math.ceil(TRUNCATE * self.sigma / self.cell))
+        r = self.reach_cells
         j = torch.arange(-r, r + 1, dtype=torch.float64, device=device) * self.cell
         g = torch.exp(-0.5 * (j / self.sigma) ** 2)
         return g / g.sum()
@@ -226,11 +238,18 @@ class GuideGrid:
         as over the whole grid (the cells beyond the box hold zeros, which add nothing to a
         sum), at the box's cost (the obstacle's HR fields at t = 0.3 s, 42 % of the grid: 3.0
         -> 2.5 ms); elsewhere the whole grid."""
-        xd = self._inside_walls(x, spacing)
-        native = x.device.type == "cpu" and native_kernels() is not None
-        box = self.reach_box(xd, spacing, inside=True) if native else None
-        f = self.smooth(self._deposit(xd, v, spacing, box))
-        return Block(f) if box is None else Block(f, tuple(box[0]))
+        ext = native_kernels() if x.device.type == "cpu" else None
+        if ext is None:
+            return Block(self.smooth(self._deposit(self._inside_walls(x, spacing), v, spacing)))
+        # the walls, the box and the deposit in one call: the values of _inside_walls,
+        # reach_box and _deposit over the box, without their passes and their host read
+        f32 = torch.float32
+        values, start = ext.deposit_reach(
+            x.to(f32).contiguous(), v.to(f32).contiguous(), list(self.lo), float(self.cell),
+            float(spacing / self.cell), list(self.shape), self._wall_bounds(spacing),
+            self.reach_cells)
+        f = self.smooth(values)
+        return Block(f, tuple(start)) if start else Block(f)
 
     def reach_box(self, x: torch.Tensor, spacing: float, inside: bool = False):
         """((i0, j0, k0), (n0, n1, n2)): the cells that particles x (cubes of side ``spacing``,
@@ -242,7 +261,7 @@ class GuideGrid:
         xd = x if inside else self._inside_walls(x, spacing)
         lo_x, hi_x = (b.double().tolist() for b in torch.aminmax(xd, dim=0))
         w = spacing / self.cell
-        r = int(math.ceil(TRUNCATE * self.sigma / self.cell))     # the taps' radius
+        r = self.reach_cells
         start, size = [], []
         for a in range(3):
             c0 = math.floor((lo_x[a] - self.lo[a]) / self.cell - 0.5 * w) - 1 - r

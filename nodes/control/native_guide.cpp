@@ -32,6 +32,7 @@
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("screened_poisson", &screened_poisson);
   m.def("deposit", &deposit);
+  m.def("deposit_reach", &deposit_reach);
   m.def("smooth", &smooth);
   m.def("sample", &sample);
   m.def("guide_sources", &guide_sources);
