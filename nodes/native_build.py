@@ -80,14 +80,14 @@ def source_files(source: Path) -> list[Path]:
     the file that includes them, recursively), each once, in the order first met: what a
     build is compiled from."""
     seen: list[Path] = []
-    todo = [Path(source)]
+    todo = [Path(source).resolve()]
     while todo:
         f = todo.pop(0)
         if f in seen:
             continue
         seen.append(f)
         for name in _LOCAL_INCLUDE.findall(f.read_text(errors="replace")):
-            included = f.parent / name
+            included = (f.parent / name).resolve()
             if not included.is_file():
                 raise FileNotFoundError(f"{included} (included by {f.name}) is missing from "
                                         "the installed package")

@@ -9,7 +9,9 @@
 // first-index ties of torch.max and torch.argmin, the same clamps (clamp_min(v, 0) keeps a
 // -0 and a NaN, as torch's does), the normal velocity summed from +0 over the three axes as
 // torch's sum is. Every particle's result depends on its own inputs only, so the values are
-// the same at any thread count and bit for bit the torch path's (tests/test_native_solids.py).
+// the same at any thread count and bit for bit the torch path's (tests/test_native_solids.py),
+// but for a NaN made from NaN or infinite velocities, which may come out with another sign or
+// payload (torch subtracts as a + (-1) b; the integrator stops the run at such a step anyway).
 #include <torch/extension.h>
 
 #include <ATen/Parallel.h>

@@ -79,7 +79,8 @@ def test_fields_over_the_particles_box_are_the_whole_grids_bit_for_bit(ext, spac
 
 
 @pytest.mark.parametrize("walls", [WALLS, None])
-@pytest.mark.parametrize("where", ["middle", "beyond", "outside", "everywhere", "none"])
+@pytest.mark.parametrize("where", ["middle", "beyond", "outside", "far", "everywhere", "none",
+                                   "one", "few"])
 def test_the_one_call_deposit_is_the_walls_box_and_deposit_in_steps(ext, walls, where):
     """fields_block's one native call (deposit_reach) gives the block the three steps gave:
     the positions moved inside the walls, their reach box (Python's arithmetic) and the
@@ -87,13 +88,18 @@ def test_the_one_call_deposit_is_the_walls_box_and_deposit_in_steps(ext, walls, 
     partly or wholly beyond the grid, everywhere, or no particles at all."""
     grid = GuideGrid((0.0, 0.0, 0.0), 0.0227, (72, 18, 26), 0.045, walls)
     g = torch.Generator().manual_seed(11)
-    n = 0 if where == "none" else 3000
+    n = {"none": 0, "one": 1, "few": 7}.get(where, 3001)   # the 8-particle blocks' tail too
     lo, size = {"middle": ((0.6, 0.1, 0.2), (0.3, 0.15, 0.2)),
                 "beyond": ((1.4, 0.3, -0.05), (0.4, 0.2, 0.2)),
                 "outside": ((2.0, 0.1, 0.1), (0.2, 0.1, 0.1)),
                 "everywhere": ((-0.02, -0.02, -0.02), (1.7, 0.45, 0.64)),
-                "none": ((0.0, 0.0, 0.0), (1.0, 1.0, 1.0))}[where]
+                "far": ((0.3, 0.1, 0.1), (0.3, 0.1, 0.1)),
+                "none": ((0.0, 0.0, 0.0), (1.0, 1.0, 1.0)),
+                "one": ((0.6, 0.1, 0.2), (0.3, 0.15, 0.2)),
+                "few": ((0.6, 0.1, 0.2), (0.3, 0.15, 0.2))}[where]
     x = torch.tensor(lo) + torch.rand(n, 3, generator=g) * torch.tensor(size)
+    if where == "far":        # one particle far beyond the grid (a cell index past int64)
+        x[3, 0], x[5, 1] = 3e17, -1e20
     v = torch.randn(n, 3, generator=g)
     for spacing in (0.032258, 0.045454):
         xd = grid._inside_walls(x, spacing)

@@ -1,10 +1,11 @@
 """The native box-collision kernels (nodes/native_solids.cpp) against their torch bodies, bit for
 bit (the same operations in the same precision, compared as bit patterns, so that even the sign
-of a zero must agree): the obstacle's slab test on paths that enter, graze, tunnel through,
-start inside, stay inside or stop on a face, with exact zeros and -0 among the velocities and
-steps along single axes; the tank's clamp with points on, inside and beyond every face; float32
-and float64; one thread and two; a whole obstacle run with and without them; and
-SPHGRAPH_NATIVE=0 runs the torch bodies."""
+of a zero must agree; a NaN made from NaN or infinite velocities may differ in sign or payload,
+and the integrator stops a run at such a step: not compared): the obstacle's slab test on
+paths that enter, graze, tunnel through, start inside, stay inside or stop on a face, with
+exact zeros and -0 among the velocities and steps along single axes; the tank's clamp with
+points on, inside and beyond every face; float32 and float64; one thread and two; a whole
+obstacle run with and without them; and SPHGRAPH_NATIVE=0 runs the torch bodies."""
 import pytest
 import torch
 
@@ -61,6 +62,7 @@ def paths(n: int, seed: int, dtype) -> tuple[torch.Tensor, torch.Tensor, torch.T
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_the_obstacle_kernel_is_the_torch_body_bit_for_bit(ext, dtype, seed):
     x0, x1, v = paths(20_000, seed, dtype)
+    assert solids.native_kernels(x0, x1, v) is ext       # the native path is what runs
     margin = 1e-3
     native = BOX.collide(x0, x1, v, margin)
     torch_body = BOX.collide_torch(x0, x1, v, margin)

@@ -162,8 +162,7 @@ std::tuple<Tensor, std::vector<int64_t>> deposit_reach(Tensor x, Tensor v, std::
       mx[i % 3] = std::max(mx[i % 3], X[i]);
       nan |= X[i] != X[i];
     }
-    TORCH_CHECK(!nan && std::isfinite(mn[0] + mn[1] + mn[2] + mx[0] + mx[1] + mx[2]),
-                "x: not finite");
+    TORCH_CHECK(!nan, "x: NaN");
     if (walls)
       for (int a = 0; a < 3; ++a) {
         mn[a] = inside_walls(mn[a], walls[a], walls[3 + a]);
@@ -172,14 +171,20 @@ std::tuple<Tensor, std::vector<int64_t>> deposit_reach(Tensor x, Tensor v, std::
     std::vector<int64_t> start(3), size(3);
     bool whole = true, none = false;
     for (int a = 0; a < 3; ++a) {
+      TORCH_CHECK(std::isfinite(mn[a]) && std::isfinite(mx[a]), "x: not finite");
+      // in double and clamped to the grid before any cast (Python's integers are exact: a
+      // position far beyond the grid gives a cell far beyond it, never an overflow)
       const double lo_x = static_cast<double>(mn[a]), hi_x = static_cast<double>(mx[a]);
-      int64_t c0 = static_cast<int64_t>(std::floor((lo_x - lo[a]) / cell - 0.5 * w)) - 1 - reach;
-      int64_t c1 = static_cast<int64_t>(std::floor((hi_x - lo[a]) / cell + 0.5 * w)) + 1 + reach;
-      c0 = std::max<int64_t>(c0, 0);
-      c1 = std::min<int64_t>(c1, shape[a] - 1);
-      if (c1 < c0) none = true;
-      start[a] = c0;
-      size[a] = c1 - c0 + 1;
+      const double top = static_cast<double>(shape[a] - 1);
+      const double f0 = std::floor((lo_x - lo[a]) / cell - 0.5 * w) - 1.0 - reach;
+      const double f1 = std::floor((hi_x - lo[a]) / cell + 0.5 * w) + 1.0 + reach;
+      const double c0 = std::max(f0, 0.0), c1 = std::min(f1, top);
+      if (c1 < c0) {
+        none = true;
+        break;
+      }
+      start[a] = static_cast<int64_t>(c0);
+      size[a] = static_cast<int64_t>(c1) - start[a] + 1;
       whole = whole && size[a] == shape[a];
     }
     if (!none && !whole) box = {start[0], start[1], start[2], size[0], size[1], size[2]};
