@@ -47,41 +47,14 @@ template <typename T> inline T nan_max(T a, T b) {
 }
 
 // clamp_to_box: every axis where x < lo (x > hi) takes lo (hi), and its velocity component
-// loses the part out of the box (clamp_min / clamp_max at 0). lo, hi: (3) the box's corners.
-std::tuple<Tensor, Tensor> clamp_to_box(Tensor x, Tensor v, Tensor lo, Tensor hi) {
-  check_points(x, "x");
-  TORCH_CHECK(v.sizes() == x.sizes(), "v: the shape of x");
-  TORCH_CHECK(x.is_floating_point(), "x: float32 or float64");
-  check(x, x, "x");
-  check(v, x, "v");
-  check(lo, x, "lo");
-  check(hi, x, "hi");
-  TORCH_CHECK(lo.numel() == 3 && hi.numel() == 3, "lo, hi: three values");
-  x = x.contiguous();
-  v = v.contiguous();
-  lo = lo.contiguous();
-  hi = hi.contiguous();
-  Tensor xo = torch::empty_like(x), vo = torch::empty_like(v);
-  const int64_t n = x.size(0);
-  AT_DISPATCH_FLOATING_TYPES(x.scalar_type(), "clamp_to_box", [&] {
-    const scalar_t* X = x.data_ptr<scalar_t>();
-    const scalar_t* V = v.data_ptr<scalar_t>();
-    const scalar_t* L = lo.data_ptr<scalar_t>();
-    const scalar_t* H = hi.data_ptr<scalar_t>();
-    scalar_t* XO = xo.data_ptr<scalar_t>();
-    scalar_t* VO = vo.data_ptr<scalar_t>();
-    at::parallel_for(0, n, 4096, [&](int64_t b, int64_t e) {
-      for (int64_t p = b; p < e; ++p)
-        for (int a = 0; a < 3; ++a) {
-          const int64_t q = 3 * p + a;
-          const scalar_t xq = X[q], vq = V[q];
-          const bool below = xq < L[a], above = xq > H[a];
-          XO[q] = below ? L[a] : (above ? H[a] : xq);
-          VO[q] = below ? clamp_min0(vq) : (above ? clamp_max0(vq) : vq);
-        }
-    });
-  });
-  return {xo, vo};
+// loses the part out of the box (clamp_min / clamp_max at 0). (x_old is not needed.)
+template <typename T>
+void clamp_one(const T*, const T* x1, const T* vv, const T* lo, const T* hi, T* xo, T* vo) {
+  for (int a = 0; a < 3; ++a) {
+    const bool below = x1[a] < lo[a], above = x1[a] > hi[a];
+    xo[a] = below ? lo[a] : (above ? hi[a] : x1[a]);
+    vo[a] = below ? clamp_min0(vv[a]) : (above ? clamp_max0(vv[a]) : vv[a]);
+  }
 }
 
 // BoxSolid.collide with its box [lo, hi] already grown by the margin: a particle whose
@@ -157,8 +130,11 @@ void collide_one(const T* x0, const T* x1, const T* vv, const T* lo, const T* hi
   for (int a = 0; a < 3; ++a) vo[a] = vv[a] - c * n[a];
 }
 
-std::tuple<Tensor, Tensor> box_solid_collide(Tensor x_old, Tensor x, Tensor v, Tensor lo,
-                                             Tensor hi) {
+// (x, v) after a solid's collision ``One`` for every particle (x_old, x, v: (N, 3); lo, hi:
+// (3) the box's corners; all of one floating dtype on the CPU), the particles split over
+// torch's threads: each result depends on its own particle only.
+template <template <typename> class One>
+std::tuple<Tensor, Tensor> per_particle(Tensor x_old, Tensor x, Tensor v, Tensor lo, Tensor hi) {
   check_points(x, "x");
   TORCH_CHECK(x_old.sizes() == x.sizes() && v.sizes() == x.sizes(),
               "x_old, v: the shape of x");
@@ -172,7 +148,7 @@ std::tuple<Tensor, Tensor> box_solid_collide(Tensor x_old, Tensor x, Tensor v, T
   hi = hi.contiguous();
   Tensor xo = torch::empty_like(x), vo = torch::empty_like(v);
   const int64_t n = x.size(0);
-  AT_DISPATCH_FLOATING_TYPES(x.scalar_type(), "box_solid_collide", [&] {
+  AT_DISPATCH_FLOATING_TYPES(x.scalar_type(), "box collision", [&] {
     const scalar_t* X0 = x_old.data_ptr<scalar_t>();
     const scalar_t* X1 = x.data_ptr<scalar_t>();
     const scalar_t* V = v.data_ptr<scalar_t>();
@@ -182,10 +158,28 @@ std::tuple<Tensor, Tensor> box_solid_collide(Tensor x_old, Tensor x, Tensor v, T
     scalar_t* VO = vo.data_ptr<scalar_t>();
     at::parallel_for(0, n, 4096, [&](int64_t b, int64_t e) {
       for (int64_t p = b; p < e; ++p)
-        collide_one(X0 + 3 * p, X1 + 3 * p, V + 3 * p, L, H, XO + 3 * p, VO + 3 * p);
+        One<scalar_t>::apply(X0 + 3 * p, X1 + 3 * p, V + 3 * p, L, H, XO + 3 * p, VO + 3 * p);
     });
   });
   return {xo, vo};
+}
+
+template <typename T> struct Clamp {
+  static void apply(const T* x0, const T* x1, const T* v, const T* lo, const T* hi, T* xo,
+                    T* vo) { clamp_one(x0, x1, v, lo, hi, xo, vo); }
+};
+template <typename T> struct Collide {
+  static void apply(const T* x0, const T* x1, const T* v, const T* lo, const T* hi, T* xo,
+                    T* vo) { collide_one(x0, x1, v, lo, hi, xo, vo); }
+};
+
+std::tuple<Tensor, Tensor> clamp_to_box(Tensor x, Tensor v, Tensor lo, Tensor hi) {
+  return per_particle<Clamp>(x, x, v, lo, hi);
+}
+
+std::tuple<Tensor, Tensor> box_solid_collide(Tensor x_old, Tensor x, Tensor v, Tensor lo,
+                                             Tensor hi) {
+  return per_particle<Collide>(x_old, x, v, lo, hi);
 }
 
 }  // namespace
