@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import base64
 import contextlib
+import functools
 import math
 from dataclasses import dataclass
 
@@ -143,12 +144,7 @@ class GuideGrid:
     def _wall_bounds(self, spacing: float, device="cpu") -> torch.Tensor:
         """(2, 3) float32: the walls' faces less half a cube of side ``spacing``, the bounds
         inside which a cube's centre keeps the cube inside the walls (empty: no walls)."""
-        f32 = torch.float32
-        if self.walls is None:
-            return torch.empty(0, dtype=f32, device=device)
-        half = 0.5 * spacing
-        return torch.stack([torch.tensor(self.walls[0], dtype=f32, device=device) + half,
-                            torch.tensor(self.walls[1], dtype=f32, device=device) - half])
+        return _wall_bounds(self.walls, spacing, str(torch.device(device)))
 
     @property
     def reach_cells(self) -> int:
@@ -191,11 +187,8 @@ class GuideGrid:
 
     def taps(self, device) -> torch.Tensor:
         """The smoothing's 2 r + 1 normalised Gaussian taps (float64), r = ceil(3 sigma /
-        cell)."""
-        r = self.reach_cells
-        j = torch.arange(-r, r + 1, dtype=torch.float64, device=device) * self.cell
-        g = torch.exp(-0.5 * (j / self.sigma) ** 2)
-        return g / g.sum()
+        cell); made once per grid and device (callers do not write to them)."""
+        return _gaussian_taps(self.sigma, self.cell, self.reach_cells, str(torch.device(device)))
 
     def smooth(self, f: torch.Tensor) -> torch.Tensor:
         """K_sigma * f for fields (C, nx, ny, nz) float32: separable, normalised, truncated
@@ -306,6 +299,26 @@ class GuideGrid:
         at the grid's faces."""
         return torch.stack([torch.gradient(psi, spacing=self.cell, dim=a)[0]
                             if psi.shape[a] > 1 else torch.zeros_like(psi) for a in range(3)])
+
+
+@functools.lru_cache(maxsize=64)
+def _gaussian_taps(sigma: float, cell: float, r: int, device: str) -> torch.Tensor:
+    """GuideGrid.taps, made once per (sigma, cell, device): a step's updates all smooth with
+    the same taps."""
+    j = torch.arange(-r, r + 1, dtype=torch.float64, device=device) * cell
+    g = torch.exp(-0.5 * (j / sigma) ** 2)
+    return g / g.sum()
+
+
+@functools.lru_cache(maxsize=64)
+def _wall_bounds(walls, spacing: float, device: str) -> torch.Tensor:
+    """GuideGrid._wall_bounds, made once per (walls, spacing, device)."""
+    f32 = torch.float32
+    if walls is None:
+        return torch.empty(0, dtype=f32, device=device)
+    half = 0.5 * spacing
+    return torch.stack([torch.tensor(walls[0], dtype=f32, device=device) + half,
+                        torch.tensor(walls[1], dtype=f32, device=device) - half])
 
 
 def native_kernels():
