@@ -10,7 +10,8 @@ import pytest
 import torch
 
 from sphgraph.graph.loader import graph_from_dict
-from sphgraph.nodes.control.guide_grid import GuideGrid, decode, encode, region_weights
+from sphgraph.nodes.control.guide_grid import GuideGrid, decode, encode
+from sphgraph.nodes.control.guide_region import region_weights
 from sphgraph.nodes.control.guide_block import Block
 from sphgraph.nodes.control.guide_solve import guide_correction
 from sphgraph.nodes.dfsph import density_rate

@@ -13,7 +13,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from sphgraph.nodes.control import guide_grid, guide_solve, guide_track
+from sphgraph.nodes.control import guide_grid, guide_region, guide_solve, guide_track
 from sphgraph.nodes.control.guide_block import Block
 from sphgraph.nodes.control.guide_grid import GuideGrid
 from sphgraph.nodes.control.guide_solve import screened_poisson, screened_poisson_torch
@@ -426,8 +426,8 @@ def test_native_region_weights_are_the_torch_weights(ext, cell):
     radius = 0.05 + torch.rand(60, generator=g) * 0.15
     weight = torch.rand(60, generator=g)
     weight[3] = 0.0
-    want = guide_grid.region_weights_torch(grid, x, radius, weight)
-    got = guide_grid.region_weights(grid, x, radius, weight)
+    want = guide_region.region_weights_torch(grid, x, radius, weight)
+    got = guide_region.region_weights(grid, x, radius, weight)
     assert got.shape == want.shape == (2, 40, 12, 20)
     assert torch.allclose(got, want, rtol=0, atol=1e-6)
     assert float(want[1].max()) == 1.0 and float((want[0] == 0).float().mean()) > 0.0

@@ -12,7 +12,10 @@ Scholars Thesis, Texas A&M University, 2023 (section 2).
     controller.py  what the HR controllers share: the keyframe file, coverage, the points check
     matcher.py     nodes control.match (standard) and control.blend (blended matching)
     guide_grid.py  the guide grid: occupancy and momentum fields over the match-point region
+    guide_region.py the region's grid and its weights W and S
+    guide_block.py the fields over the box of cells they are not zero in
     guide_track.py the /guide record and the track the HR run reads back
     guide_solve.py the guided correction: position (transport) and low-pass velocity terms
     guide.py       node control.guide (guided matching, docs/control.md)
+    native_match.cpp, native_guide.cpp (+ guide_*.h): their C++ kernels
 """

@@ -32,7 +32,8 @@ from pydantic import Field
 
 from sphgraph.graph import Port
 from sphgraph.nodes.control.controller import KeyframeController, KeyframeParams
-from sphgraph.nodes.control.guide_grid import magnitude, grid_threads, region_weights
+from sphgraph.nodes.control.guide_grid import magnitude, grid_threads
+from sphgraph.nodes.control.guide_region import region_weights
 from sphgraph.nodes.control.guide_solve import guide_correction
 from sphgraph.nodes.control.guide_track import GuideTrack, track_from_guide_messages
 from sphgraph.nodes.topics import GUIDE_TOPIC

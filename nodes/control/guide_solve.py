@@ -3,7 +3,7 @@ docs/control.md, "Guided matching").
 
 With phi, u = M / phi the preview's (LR) and the HR run's fields on the same grid
 (:mod:`nodes.control.guide_grid`), e = phi_HR - phi_LR the occupancy error, W the region's
-weight and S its support (:func:`guide_grid.region_weights`):
+weight and S its support (:func:`guide_region.region_weights`):
 
 * **Position term.** The least-kinetic-energy velocity g = grad psi that, added to the flow,
   removes W e at the rate 1 / tau_x (the continuity equation d phi / dt + div(phi u) = 0,

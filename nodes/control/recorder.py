@@ -20,7 +20,8 @@ import torch
 from pydantic import Field
 
 from sphgraph.graph import Node, NodeParams, Port
-from sphgraph.nodes.control.guide_grid import grid_threads, region_grid
+from sphgraph.nodes.control.guide_grid import grid_threads
+from sphgraph.nodes.control.guide_region import region_grid
 from sphgraph.nodes.control.guide_track import (ATTACHMENT_MEDIA_TYPE, GUIDE_SCHEMA,
                                                 GUIDE_SCHEMA_NAME, guide_record)
 from sphgraph.nodes.control.keyframes import KEYFRAME_SCHEMA, KEYFRAME_SCHEMA_NAME, \
