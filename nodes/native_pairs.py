@@ -46,8 +46,9 @@ def extension():
     return EXTENSION.module_or_warn("the torch path")
 
 
-def _usable(tensors) -> bool:
-    """Every tensor on the CPU, the floats all float32 or all float64, the others int64."""
+def usable(tensors) -> bool:
+    """Every tensor on the CPU, the floats all float32 or all float64, the others int64: what
+    the native kernels take."""
     dtypes = set()
     for t in tensors:
         if t.device.type != "cpu" or not (t.is_floating_point() or t.dtype == torch.int64):
@@ -158,7 +159,7 @@ def row_sums(index: torch.Tensor, n: int, offsets: torch.Tensor | None, kernel: 
     tensors = [t for t in (index, *pair_args, *other_args) if isinstance(t, torch.Tensor)]
     if offsets is not None:
         tensors.append(offsets)
-    if not _usable(tensors) or index.dim() != 1 \
+    if not usable(tensors) or index.dim() != 1 \
             or any(a.shape[-1] != index.numel() for a in pair_args):
         return None
     ext = extension()
@@ -178,7 +179,7 @@ def scale(name: str, r: torch.Tensor, h: float, factor: float | None):
     """The native ``pairs.pair_scale`` of the rule ``name``: (P,), or None when this call is not
     for the native path. Raises KeyError for an unknown name."""
     rule, c, eps = SCALES[name](h)
-    if not _usable((r,)) or r.dim() != 1 or not r.is_floating_point():
+    if not usable((r,)) or r.dim() != 1 or not r.is_floating_point():
         return None
     ext = extension()
     if ext is None:
@@ -205,7 +206,7 @@ def row_offsets(index: torch.Tensor, n: int) -> torch.Tensor | None:
 
 def geometry(xa: torch.Tensor, a: torch.Tensor, xb: torch.Tensor, b: torch.Tensor):
     """Native ``pair_geometry``: (dx as a (P, 3) view of (3, P) rows, r), or None."""
-    if not _usable((xa, a, xb, b)) or xa.dim() != 2 or xb.dim() != 2 or a.shape != b.shape \
+    if not usable((xa, a, xb, b)) or xa.dim() != 2 or xb.dim() != 2 or a.shape != b.shape \
             or a.dim() != 1:
         return None
     ext = extension()

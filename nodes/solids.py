@@ -68,8 +68,7 @@ def _box_tensors(lo: Vec3, hi: Vec3, like: torch.Tensor):
 def native_kernels(*tensors: torch.Tensor):
     """The compiled box-collision kernels when ``tensors`` are CPU float32 or float64 tensors
     of one dtype and ``SPHGRAPH_NATIVE`` is not ``0``; else None (the torch bodies run)."""
-    if not native_pairs.enabled() or tensors[0].dtype not in (torch.float32, torch.float64) \
-            or any(t.device.type != "cpu" or t.dtype != tensors[0].dtype for t in tensors):
+    if not native_pairs.enabled() or not native_pairs.usable(tensors):
         return None
     return SOLID_KERNELS.module_or_warn("the torch path for the box collisions")
 

@@ -50,14 +50,19 @@ class Look(Node):
         return {}
 
 
-def test_phases_and_the_on_node_hook():
+def clock_plan(sink: str, sink_type: type):
+    """The toy clock graph (start, tick as its state) with one sink ``sink`` that reads it."""
     spec = graph_from_dict({
         "nodes": [{"id": "start", "type": "toy.start"}, {"id": "tick", "type": "toy.tick"},
-                  {"id": "look", "type": "toy.look"}],
+                  {"id": sink, "type": sink_type.type_name}],
         "edges": [{"from": "state.clock", "to": "tick.clock"},
-                  {"from": "state.clock", "to": "look.clock"}],
+                  {"from": "state.clock", "to": f"{sink}.clock"}],
         "state": {"clock": {"init": "start.clock", "next": "tick.clock"}}})
-    plan = make_plan(validate(spec, Registry([Start, Tick, Look])))
+    return make_plan(validate(spec, Registry([Start, Tick, sink_type])))
+
+
+def test_phases_and_the_on_node_hook():
+    plan = clock_plan("look", Look)
     ctx = Context(device=torch.device("cpu"), seed=0, output=NullOutput(), end_time=1.0)
     calls = []
 
@@ -123,13 +128,7 @@ class Cycle(Node):
 
 
 def _cycle_run(end_time=1.0):
-    spec = graph_from_dict({
-        "nodes": [{"id": "start", "type": "toy.start"}, {"id": "tick", "type": "toy.tick"},
-                  {"id": "ring", "type": "toy.cycle"}],
-        "edges": [{"from": "state.clock", "to": "tick.clock"},
-                  {"from": "state.clock", "to": "ring.clock"}],
-        "state": {"clock": {"init": "start.clock", "next": "tick.clock"}}})
-    plan = make_plan(validate(spec, Registry([Start, Tick, Cycle])))
+    plan = clock_plan("ring", Cycle)
     Scheduler(plan, Context(device=torch.device("cpu"), seed=0, output=NullOutput(),
                             end_time=end_time)).run()
     return plan.graph.nodes["ring"]

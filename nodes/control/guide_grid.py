@@ -248,7 +248,9 @@ class GuideGrid:
         """((i0, j0, k0), (n0, n1, n2)): the cells that particles x (cubes of side ``spacing``,
         moved inside the walls as the deposit moves them; ``inside``: x are so already) touch,
         widened by the smoothing's reach and a cell of rounding each way, within the grid;
-        None when that is the whole grid or there are no particles (one host sync)."""
+        None when that is the whole grid or there are no particles (one host sync). The native
+        ``deposit_reach`` of :meth:`fields_block` finds the same box itself: this is its
+        reference (tests/test_native_guide.py)."""
         if x.shape[0] == 0:
             return None
         xd = x if inside else self._inside_walls(x, spacing)
