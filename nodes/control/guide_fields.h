@@ -7,31 +7,23 @@
 
 namespace {
 
-// (4, nx, ny, nz): phi and M of particles deposited as cubes of side w cells by their exact
-// overlaps with the cells (GuideGrid.deposit's float32 operations in its order: per particle,
-// its K^3 cells in C order, so every cell's sum is the torch path's index_add_ order; the two
-// halves of the particles on two threads, their grids added). x: (N, 3)
-// float32, already clamped inside the walls; lo: the grid's corner; v: (N, 3) float32.
-// `box` (empty: the whole grid): (i0, j0, k0, n0, n1, n2), the grid's cells i0 .. i0 + n0 - 1
-// (and so on) that every particle's cube lies in; the result is then those cells alone,
-// (4, n0, n1, n2), the same values (the same arithmetic in grid coordinates; the adds of a
-// zero weight, which the whole grid puts on its edge cells, go to the box's edge cells: the
-// box lies in the grid, so clamping to it clamps to the grid too).
 // torch.maximum(torch.minimum(x, hi), lo) of one value: a NaN stays NaN
 inline float inside_walls(float x, float lo, float hi) {
   const float m = std::isnan(x) ? x : (x < hi ? x : hi);
   return std::isnan(m) ? m : (m > lo ? m : lo);
 }
 
-// deposit of positions moved inside the walls first when ``walls`` (lo[3], hi[3]) is given
-Tensor deposit_inside(Tensor x, Tensor v, std::vector<double> lo, double cell, double w,
-                      std::vector<int64_t> shape, std::vector<int64_t> box, const float* walls);
-
-Tensor deposit(Tensor x, Tensor v, std::vector<double> lo, double cell, double w,
-               std::vector<int64_t> shape, std::vector<int64_t> box) {
-  return deposit_inside(x, v, lo, cell, w, shape, box, nullptr);
-}
-
+// (4, nx, ny, nz): phi and M of particles deposited as cubes of side w cells by their exact
+// overlaps with the cells (GuideGrid.deposit's float32 operations in its order: per particle,
+// its K^3 cells in C order, so every cell's sum is the torch path's index_add_ order; the two
+// halves of the particles on two threads, their grids added). x: (N, 3)
+// float32, clamped inside the walls already or, when ``walls`` (lo[3], then hi[3]) is given,
+// here; lo: the grid's corner; v: (N, 3) float32.
+// `box` (empty: the whole grid): (i0, j0, k0, n0, n1, n2), the grid's cells i0 .. i0 + n0 - 1
+// (and so on) that every particle's cube lies in; the result is then those cells alone,
+// (4, n0, n1, n2), the same values (the same arithmetic in grid coordinates; the adds of a
+// zero weight, which the whole grid puts on its edge cells, go to the box's edge cells: the
+// box lies in the grid, so clamping to it clamps to the grid too).
 Tensor deposit_inside(Tensor x, Tensor v, std::vector<double> lo, double cell, double w,
                       std::vector<int64_t> shape, std::vector<int64_t> box, const float* walls) {
   TORCH_CHECK(x.dim() == 2 && x.size(1) == 3 && v.sizes() == x.sizes(), "x, v: (N, 3)");
@@ -106,6 +98,11 @@ Tensor deposit_inside(Tensor x, Tensor v, std::vector<double> lo, double cell, d
     for (int64_t q = b; q < e; ++q) O[q] += S2[q];
   });
   return out;
+}
+
+Tensor deposit(Tensor x, Tensor v, std::vector<double> lo, double cell, double w,
+               std::vector<int64_t> shape, std::vector<int64_t> box) {
+  return deposit_inside(x, v, lo, cell, w, shape, box, nullptr);
 }
 
 // The HR run's deposit of one update in one call (GuideGrid.fields_block): the positions x
