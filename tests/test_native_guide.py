@@ -207,6 +207,41 @@ def test_native_sampling_is_grid_sample(ext, shape):
     assert grid.sample(f, torch.zeros(0, 3)).shape == (0, 4)
 
 
+@pytest.mark.parametrize("start", [(0, 0, 0), (3, 1, 2)])
+def test_the_applied_change_is_the_sampled_change_bit_for_bit(ext, start, monkeypatch):
+    """apply_change's one pass (v + dv, the count with S > 0, max |dv|) is the sampling and
+    the tensor operations it replaces, bit for bit, with points outside the grid (S = 0
+    there), a NaN velocity change (the maximum is NaN) and no points at all."""
+    grid = GuideGrid((0.1, -0.2, 0.3), 0.03, (40, 12, 17), 0.03, None)
+    gen = torch.Generator().manual_seed(7)
+    f = torch.randn(4, 30, 10, 14, generator=gen)
+    f[3] = f[3].abs() * (torch.rand(30, 10, 14, generator=gen) > 0.3)
+    lo, hi = torch.tensor(grid.lo), torch.tensor(grid.hi)
+    x = lo - 0.05 + torch.rand(9001, 3, generator=gen) * (hi - lo + 0.1)
+    v = torch.randn(9001, 3, generator=gen)
+
+    def torch_body(f, x, v):
+        d = grid.sample(f, x, start)
+        dv = d[:, :3]
+        largest = float(guide_grid.magnitude(dv, -1).max()) if x.shape[0] else 0.0
+        return v + dv, int((d[:, 3] > 0).sum()), largest
+
+    got, want = grid.apply_change(f, x, v, start), torch_body(f, x, v)
+    assert torch.equal(got[0], want[0]) and got[1:] == want[1:]
+    assert 0 < got[1] < 9001 and got[2] > 0
+    bad = f.clone()
+    bad[1, 4, 5, 6] = float("nan")
+    got, want = grid.apply_change(bad, x, v, start), torch_body(bad, x, v)
+    assert torch.equal(got[0].isnan(), want[0].isnan()) and np.isnan(got[2]) and np.isnan(want[2])
+    assert got[1] == want[1]
+    empty = grid.apply_change(f, x[:0], v[:0], start)
+    assert empty[0].shape == (0, 3) and empty[1:] == (0, 0.0)
+    monkeypatch.setenv("SPHGRAPH_NATIVE", "0")          # the torch path, float64 v included
+    v64 = v.double()
+    fallback = grid.apply_change(f, x, v64, start)
+    assert fallback[0].dtype == torch.float64 and fallback[1] == want[1]
+
+
 def guide_fields(shape, seed):
     """(lr, hr, w, s): smoothed-looking fields with empty cells (phi below the velocity floor),
     partly filled ones and full ones, and a region weight falling to zero."""
@@ -379,6 +414,7 @@ def test_the_split_kernels_give_the_same_result_at_any_thread_count(ext):
 
     def run():
         return (grid.smooth(lr), grid.sample(lr, x), ext.hermite(lr, w, hr, s, c),
+                grid.apply_change(lr, x, x, (0, 0, 0))[0],
                 grid.deposit(x, torch.ones_like(x), 0.0323),
                 ext.guide_velocity(lr, [0, 0, 0], hr, [0, 0, 0], w, s, psi, 1, grid.cell, 0.3,
                                    0.5, guide_grid.PHI_FLOOR, guide_solve.CHI_FULL)[0],

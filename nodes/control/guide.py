@@ -32,7 +32,7 @@ from pydantic import Field
 
 from sphgraph.graph import Port
 from sphgraph.nodes.control.controller import KeyframeController, KeyframeParams
-from sphgraph.nodes.control.guide_grid import magnitude, grid_threads
+from sphgraph.nodes.control.guide_grid import grid_threads
 from sphgraph.nodes.control.guide_region import region_weights
 from sphgraph.nodes.control.guide_solve import guide_correction
 from sphgraph.nodes.control.guide_track import GuideTrack, track_from_guide_messages
@@ -149,16 +149,13 @@ class Guide(KeyframeController):
                             f"by {c.occupancy_error:.2f} (occupancy, 0 = same, 2 = disjoint) in "
                             f"the match-point region at t = {t:.6g} s: a guide of another "
                             "scene?", "keyframes")
-        dv = grid.sample(c.dv.values, p.x, c.dv.start)
-        in_range = dv[:, 3] > 0
-        dv = dv[:, :3]
+        v, in_range, max_dv = grid.apply_change(c.dv.values, p.x, p.v, c.dv.start)
         self.updates += 1
         self.last = {"time": t, "keyframe": k, "alpha": alpha, "gain": g,
                      "occupancy_error": c.occupancy_error, "velocity_error": c.velocity_error,
                      "iterations": c.iterations, "converged": c.converged,
                      "solver_residual": c.residual,
                      "max_position_speed": c.max_position_speed,
-                     "particles_in_range": int(in_range.sum()),
-                     "max_dv": float(magnitude(dv, -1).max()) if p.n else 0.0}
+                     "particles_in_range": in_range, "max_dv": max_dv}
         self.channel.write(t, self.last)
-        return replace(p, v=p.v + dv.to(p.v.dtype))
+        return replace(p, v=v)

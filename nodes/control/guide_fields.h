@@ -253,16 +253,51 @@ Tensor smooth(Tensor f, Tensor taps) {
   return a;
 }
 
-// (N, C): fields f (C, nx, ny, nz) at points x (N, 3) by trilinear interpolation between the
-// cell centres lo + (i + 1/2) cell, zero beyond the outermost centres' neighbours (a corner
-// outside the grid adds nothing): GuideGrid.sample's grid_sample (align_corners, zeros),
-// float32 rounding apart.
-Tensor sample(Tensor f, Tensor x, std::vector<double> lo, double cell) {
+// acc[0 .. C) += fields F (C planes of `cells`, shape n) at point xp by trilinear
+// interpolation between the cell centres `first` + i cell (sample's arithmetic, one point)
+inline void trilinear(const float* F, int64_t C, const int64_t* n, int64_t cells,
+                      const float* first, float fcell, const float* xp, float* acc) {
+  int64_t i0[3];
+  float w1[3];
+  for (int a = 0; a < 3; ++a) {
+    const float u = n[a] > 1 ? (xp[a] - first[a]) / fcell : 0.0f;
+    const float fl = std::floor(u);
+    i0[a] = static_cast<int64_t>(fl);
+    w1[a] = u - fl;
+  }
+  for (int dx = 0; dx < 2; ++dx) {
+    const int64_t i = i0[0] + dx;
+    if (i < 0 || i >= n[0]) continue;
+    const float wx = dx ? w1[0] : 1.0f - w1[0];
+    for (int dy = 0; dy < 2; ++dy) {
+      const int64_t j = i0[1] + dy;
+      if (j < 0 || j >= n[1]) continue;
+      const float wy = dy ? w1[1] : 1.0f - w1[1];
+      for (int dz = 0; dz < 2; ++dz) {
+        const int64_t k = i0[2] + dz;
+        if (k < 0 || k >= n[2]) continue;
+        const float wt = (wx * wy) * (dz ? w1[2] : 1.0f - w1[2]);
+        const int64_t c = (i * n[1] + j) * n[2] + k;
+        for (int64_t ch = 0; ch < C; ++ch) acc[ch] += wt * F[ch * cells + c];
+      }
+    }
+  }
+}
+
+void check_sample_inputs(const Tensor& f, const Tensor& x, const std::vector<double>& lo) {
   TORCH_CHECK(f.dim() == 4 && f.scalar_type() == torch::kFloat && f.device().is_cpu(),
               "f: (C, nx, ny, nz) float32 on the CPU");
   TORCH_CHECK(x.dim() == 2 && x.size(1) == 3 && x.scalar_type() == torch::kFloat,
               "x: (N, 3) float32");
   TORCH_CHECK(lo.size() == 3, "lo: three values");
+}
+
+// (N, C): fields f (C, nx, ny, nz) at points x (N, 3) by trilinear interpolation between the
+// cell centres lo + (i + 1/2) cell, zero beyond the outermost centres' neighbours (a corner
+// outside the grid adds nothing): GuideGrid.sample's grid_sample (align_corners, zeros),
+// float32 rounding apart.
+Tensor sample(Tensor f, Tensor x, std::vector<double> lo, double cell) {
+  check_sample_inputs(f, x, lo);
   f = f.contiguous();
   x = x.contiguous();
   const int64_t C = f.size(0), N = x.size(0), n[3] = {f.size(1), f.size(2), f.size(3)};
@@ -275,36 +310,67 @@ Tensor sample(Tensor f, Tensor x, std::vector<double> lo, double cell) {
   float first[3];
   for (int a = 0; a < 3; ++a) first[a] = static_cast<float>(lo[a] + 0.5 * cell);
   at::parallel_for(0, N, grain(8 * C), [&](int64_t b, int64_t e) {
-  for (int64_t p = b; p < e; ++p) {
-    int64_t i0[3];
-    float w1[3];
-    for (int a = 0; a < 3; ++a) {
-      const float u = n[a] > 1 ? (X[3 * p + a] - first[a]) / fcell : 0.0f;
-      const float fl = std::floor(u);
-      i0[a] = static_cast<int64_t>(fl);
-      w1[a] = u - fl;
-    }
-    float* op = o + p * C;
-    for (int dx = 0; dx < 2; ++dx) {
-      const int64_t i = i0[0] + dx;
-      if (i < 0 || i >= n[0]) continue;
-      const float wx = dx ? w1[0] : 1.0f - w1[0];
-      for (int dy = 0; dy < 2; ++dy) {
-        const int64_t j = i0[1] + dy;
-        if (j < 0 || j >= n[1]) continue;
-        const float wy = dy ? w1[1] : 1.0f - w1[1];
-        for (int dz = 0; dz < 2; ++dz) {
-          const int64_t k = i0[2] + dz;
-          if (k < 0 || k >= n[2]) continue;
-          const float wt = (wx * wy) * (dz ? w1[2] : 1.0f - w1[2]);
-          const int64_t c = (i * n[1] + j) * n[2] + k;
-          for (int64_t ch = 0; ch < C; ++ch) op[ch] += wt * F[ch * cells + c];
-        }
-      }
-    }
-  }
+    for (int64_t p = b; p < e; ++p) trilinear(F, C, n, cells, first, fcell, X + 3 * p, o + p * C);
   });
   return out;
+}
+
+// An update's velocity change applied (Guide.update): with d = sample(f, x) for the fields
+// (dv_x, dv_y, dv_z, S), returns (v + d[:, :3], the count of d[:, 3] > 0, max |d[:, :3]|^2)
+// for float32 v (N, 3): the same float32 values as the tensor operations (|d|^2 as
+// (dx^2 + dy^2) + dz^2, magnitude's sum; the maximum NaN if any is, 0 for no points). The
+// caller takes the square root by torch's sqrt, as magnitude does (torch's vectorised float32
+// sqrt is not always the correctly rounded one).
+std::tuple<Tensor, int64_t, double> sample_apply(Tensor f, Tensor x, Tensor v,
+                                                 std::vector<double> lo, double cell) {
+  check_sample_inputs(f, x, lo);
+  TORCH_CHECK(f.size(0) == 4, "f: (4, nx, ny, nz): the velocity change, then S");
+  TORCH_CHECK(v.sizes() == x.sizes() && v.scalar_type() == torch::kFloat, "v: (N, 3) float32");
+  f = f.contiguous();
+  x = x.contiguous();
+  v = v.contiguous();
+  const int64_t N = x.size(0), n[3] = {f.size(1), f.size(2), f.size(3)};
+  const int64_t cells = n[0] * n[1] * n[2];
+  Tensor out = torch::empty_like(v);
+  float* o = out.data_ptr<float>();
+  const float* F = f.data_ptr<float>();
+  const float* X = x.data_ptr<float>();
+  const float* V = v.data_ptr<float>();
+  const float fcell = static_cast<float>(cell);
+  float first[3];
+  for (int a = 0; a < 3; ++a) first[a] = static_cast<float>(lo[a] + 0.5 * cell);
+  const int64_t chunk = 4096, chunks = (N + chunk - 1) / chunk;
+  std::vector<int64_t> counts(chunks, 0);
+  std::vector<float> largest(chunks, 0.0f);
+  std::vector<char> nan(chunks, 0);
+  at::parallel_for(0, chunks, 1, [&](int64_t cb, int64_t ce) {
+    for (int64_t q = cb; q < ce; ++q) {
+      int64_t count = 0;
+      float top = 0.0f;
+      bool any_nan = false;
+      for (int64_t p = q * chunk; p < std::min(N, (q + 1) * chunk); ++p) {
+        float d[4] = {0.0f, 0.0f, 0.0f, 0.0f};
+        trilinear(F, 4, n, cells, first, fcell, X + 3 * p, d);
+        for (int a = 0; a < 3; ++a) o[3 * p + a] = V[3 * p + a] + d[a];
+        count += d[3] > 0.0f;
+        const float m = (d[0] * d[0] + d[1] * d[1]) + d[2] * d[2];
+        any_nan = any_nan || std::isnan(m);
+        top = m > top ? m : top;
+      }
+      counts[q] = count;
+      largest[q] = top;
+      nan[q] = any_nan;
+    }
+  });
+  int64_t count = 0;
+  float top = 0.0f;
+  bool any_nan = false;
+  for (int64_t q = 0; q < chunks; ++q) {
+    count += counts[q];
+    top = largest[q] > top ? largest[q] : top;
+    any_nan = any_nan || nan[q];
+  }
+  return {out, count, any_nan ? std::nan("") : static_cast<double>(top)};
 }
 
 // (2, nx, ny, nz) float32: W and S of the match points (x (K, 3), radius (K), weight (K), all

@@ -280,6 +280,24 @@ class GuideGrid:
             return self.sample_torch(f, x, lo)
         return ext.sample(f.contiguous(), x.to(torch.float32).contiguous(), lo, float(self.cell))
 
+    def apply_change(self, f: torch.Tensor, x: torch.Tensor, v: torch.Tensor,
+                     start: Cells = (0, 0, 0)) -> tuple[torch.Tensor, int, float]:
+        """(v + dv, the count of points with S > 0, max |dv|) for the fields f = (dv, S)
+        (4, n0, n1, n2) over the cells from ``start`` sampled at x (:meth:`sample`): an
+        update's velocity change applied. For float32 v on the CPU one native pass (the same
+        values), else :meth:`sample` and tensor operations."""
+        ext = native_kernels() if f.device.type == "cpu" else None
+        if ext is not None and f.dtype == v.dtype == torch.float32:
+            lo = [a + i * self.cell for a, i in zip(self.lo, start)]
+            moved, count, square = ext.sample_apply(f.contiguous(),
+                                                    x.to(torch.float32).contiguous(),
+                                                    v.contiguous(), lo, float(self.cell))
+            return moved, count, float(torch.tensor(square, dtype=torch.float32).sqrt())
+        d = self.sample(f, x, start)
+        dv = d[:, :3]
+        largest = float(magnitude(dv, -1).max()) if x.shape[0] else 0.0
+        return v + dv.to(v.dtype), int((d[:, 3] > 0).sum()), largest
+
     def sample_torch(self, f: torch.Tensor, x: torch.Tensor, lo=None) -> torch.Tensor:
         """:meth:`sample` by ``grid_sample`` (any device; the native kernel's reference), the
         fields' first cell's corner at ``lo`` (the grid's by default)."""

@@ -35,6 +35,7 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("deposit_reach", &deposit_reach);
   m.def("smooth", &smooth);
   m.def("sample", &sample);
+  m.def("sample_apply", &sample_apply);
   m.def("guide_sources", &guide_sources);
   m.def("guide_velocity", &guide_velocity);
   m.def("decode_half", &decode_half);
