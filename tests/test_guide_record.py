@@ -61,6 +61,29 @@ def test_packed_float16_bytes_are_numpys_bit_for_bit(count, monkeypatch):
                        f.half().float().view(torch.int32))
 
 
+@pytest.mark.parametrize("count", [65536, 65533])
+def test_every_float16_bit_pattern_unpacks_as_numpy_converts_it(count, monkeypatch):
+    """The native unpacking (the CPU's conversion instruction, eight at a time, where it has
+    one; the tail one by one) against numpy's float16 -> float32 over every bit pattern, in a
+    shuffled order: the same float32 bits, infinities, subnormals and -0 included; a NaN stays
+    a NaN with its sign (a signalling one may come out quieted)."""
+    halves = torch.randperm(65536, generator=torch.Generator().manual_seed(count))[:count]
+    bits = halves.numpy().astype("<u2")
+    raw = np.ascontiguousarray(bits.view(np.uint8).reshape(-1, 2).T).tobytes()
+    native = guide_track.unpack_half(raw, count).numpy().view("<u4")
+    monkeypatch.setenv("SPHGRAPH_NATIVE", "0")
+    assert np.array_equal(guide_track.unpack_half(raw, count).numpy().view("<u4"),
+                          bits.view("<f2").astype("<f4").view("<u4"))
+    want = bits.view("<f2").astype("<f4")
+    nan = np.isnan(want)
+    assert 0 < nan.sum() < count
+    assert np.array_equal(native[~nan], want.view("<u4")[~nan])
+    got = native.view("<f4")
+    assert np.isnan(got[nan]).all() and np.array_equal(np.signbit(got[nan]), np.signbit(want[nan]))
+    quiet = nan & ((bits & 0x0200) != 0)                 # quiet NaNs: their payload kept too
+    assert np.array_equal(native[quiet], want.view("<u4")[quiet])
+
+
 @pytest.mark.parametrize("native_on", [True, False])
 def test_an_attached_frame_decodes_to_the_float16_fields_bit_for_bit(native_on, monkeypatch):
     """Its fields are the float16 rounding of what was recorded, everywhere (a -0 kept), and

@@ -18,6 +18,17 @@
 #include <immintrin.h>
 #endif
 
+// A per-cell loop compiled twice, for AVX2 and the baseline, the CPU picking at load time
+// (GCC's target_clones): twice the values an instruction where the CPU has AVX2. Each value
+// takes the same IEEE operations either way (no fused multiply-add: the builds take
+// -ffp-contract=off, and FMA is not in the AVX2 clone; no sum is reordered), so both clones
+// give the same bits, on any machine.
+#if defined(__x86_64__) && defined(__GNUC__) && !defined(__clang__)
+#define GUIDE_CLONES __attribute__((target_clones("avx2", "default")))
+#else
+#define GUIDE_CLONES
+#endif
+
 namespace {
 
 using torch::Tensor;

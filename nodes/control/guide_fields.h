@@ -191,9 +191,58 @@ std::tuple<Tensor, std::vector<int64_t>> deposit_reach(Tensor x, Tensor v, std::
                                                                            box.begin() + 3)};
 }
 
+// One (channel c, x plane p) of smooth (below): its x pass from the 2r + 1 input planes
+// around p into xs, its y pass into ys, its z pass into `out` (the plane's ny * nz values);
+// `line` holds nz + 2r values, zero at both ends. Compiled for AVX2 too (GUIDE_CLONES).
+GUIDE_CLONES
+void smooth_plane(const float* __restrict in, float* __restrict out, float* __restrict xs,
+                  float* __restrict ys, float* __restrict line, const float* g, int64_t r,
+                  int64_t nx, int64_t ny, int64_t nz, int64_t c, int64_t p) {
+  const int64_t plane = ny * nz;
+  // x: xs = sum_t g[t] f[c, p + t - r, :, :]
+  std::fill(xs, xs + plane, 0.0f);
+  const int64_t t0 = std::max<int64_t>(0, r - p);
+  const int64_t t1 = std::min<int64_t>(2 * r, r + (nx - 1 - p));
+  for (int64_t t = t0; t <= t1; ++t) {
+    const float gt = g[t];
+    const float* __restrict sp = in + (c * nx + p + t - r) * plane;
+    for (int64_t q = 0; q < plane; ++q) xs[q] += gt * sp[q];
+  }
+  // y: ys[y, :] = sum_t g[t] xs[y + t - r, :]
+  for (int64_t y = 0; y < ny; ++y) {
+    float* __restrict dp = ys + y * nz;
+    std::fill(dp, dp + nz, 0.0f);
+    const int64_t u0 = std::max<int64_t>(0, r - y);
+    const int64_t u1 = std::min<int64_t>(2 * r, r + (ny - 1 - y));
+    for (int64_t t = u0; t <= u1; ++t) {
+      const float gt = g[t];
+      const float* __restrict sp = xs + (y + t - r) * nz;
+      for (int64_t q = 0; q < nz; ++q) dp[q] += gt * sp[q];
+    }
+  }
+  // z: each line copied between r zeros on either side (each output's taps added in tap
+  // order, from zero, the taps in the outer loop so that the outputs are added to side by
+  // side)
+  for (int64_t y = 0; y < ny; ++y) {
+    std::copy(ys + y * nz, ys + (y + 1) * nz, line + r);
+    float* __restrict dp = out + y * nz;
+    std::fill(dp, dp + nz, 0.0f);
+    for (int64_t t = 0; t <= 2 * r; ++t) {
+      const float gt = g[t];
+      for (int64_t q = 0; q < nz; ++q) dp[q] += gt * line[q + t];
+    }
+  }
+}
+
 // K * f for fields f (C, nx, ny, nz): the taps g (2r + 1, normalised, symmetric) along x, then
 // y, then z, zero beyond the grid (GuideGrid.smooth's three grouped convolutions; each output
 // sums its taps in tap order, so it differs from conv3d's by float32 rounding only).
+// The y and z passes stay inside one x plane, so each (channel, x plane) is made whole while
+// its planes are in the cache and written out once (smooth_plane), by the AVX2 clone where
+// the CPU has AVX2: on the obstacle's HR block (4 x 99 x 27 x 44) 0.60 -> 0.38 ms at two
+// threads (made per plane alone, without the clone, it was no faster: the passes are bound
+// by their arithmetic, not by memory). Every value is the same sum in the same order as pass
+// by pass.
 Tensor smooth(Tensor f, Tensor taps) {
   TORCH_CHECK(f.dim() == 4 && f.scalar_type() == torch::kFloat && f.device().is_cpu(),
               "f: (C, nx, ny, nz) float32 on the CPU");
@@ -202,56 +251,21 @@ Tensor smooth(Tensor f, Tensor taps) {
   taps = taps.contiguous();
   const int64_t r = taps.size(0) / 2;
   const float* g = taps.data_ptr<float>();
-  const int64_t C = f.size(0), n[3] = {f.size(1), f.size(2), f.size(3)};
+  const int64_t C = f.size(0), nx = f.size(1), ny = f.size(2), nz = f.size(3);
+  const int64_t plane = ny * nz;
   f = f.contiguous();
-  // x: f -> a, y: a -> b, z: b -> a (the input is never written)
-  Tensor a = torch::empty_like(f), b = torch::empty_like(f);
-  const float* passes_in[3] = {f.data_ptr<float>(), a.data_ptr<float>(), b.data_ptr<float>()};
-  float* passes_out[3] = {a.data_ptr<float>(), b.data_ptr<float>(), a.data_ptr<float>()};
-  for (int axis = 0; axis < 3; ++axis) {
-    const float* in = passes_in[axis];
-    float* out = passes_out[axis];
-    const int64_t len = n[axis];
-    if (axis < 2) {
-      // out[o, p, :] = sum_t g[t] in[o, p + t - r, :], the inner rows contiguous
-      const int64_t inner = axis == 0 ? n[1] * n[2] : n[2];
-      const int64_t outer = axis == 0 ? C : C * n[0];
-      at::parallel_for(0, outer * len, grain(inner * (2 * r + 1)), [&](int64_t b, int64_t e) {
-        for (int64_t row = b; row < e; ++row) {
-          const int64_t o = row / len, p = row % len;
-          float* __restrict dp = out + (o * len + p) * inner;
-          std::fill(dp, dp + inner, 0.0f);
-          const int64_t t0 = std::max<int64_t>(0, r - p);
-          const int64_t t1 = std::min<int64_t>(2 * r, r + (len - 1 - p));
-          for (int64_t t = t0; t <= t1; ++t) {
-            const float gt = g[t];
-            const float* __restrict sp = in + (o * len + p + t - r) * inner;
-            for (int64_t q = 0; q < inner; ++q) dp[q] += gt * sp[q];
-          }
-        }
-      });
-    } else {
-      // each z line copied between r zeros on either side
-      const int64_t lines = C * n[0] * n[1];
-      // (each output's taps added in tap order, from zero: a sum per output, the taps in the
-      // outer loop so that the outputs are added to side by side)
-      at::parallel_for(0, lines, grain(len * (2 * r + 1)), [&](int64_t b, int64_t e) {
-        std::vector<float> line(len + 2 * r, 0.0f);
-        for (int64_t l = b; l < e; ++l) {
-          std::copy(in + l * len, in + (l + 1) * len, line.begin() + r);
-          float* __restrict dp = out + l * len;
-          const float* __restrict lp = line.data();
-          std::fill(dp, dp + len, 0.0f);
-          for (int64_t t = 0; t <= 2 * r; ++t) {
-            const float gt = g[t];
-            for (int64_t p = 0; p < len; ++p) dp[p] += gt * lp[p + t];
-          }
-        }
-      });
-    }
-  }
-  return a;
+  Tensor out = torch::empty_like(f);
+  const float* in = f.data_ptr<float>();
+  float* o = out.data_ptr<float>();
+  at::parallel_for(0, C * nx, grain(3 * plane * (2 * r + 1)), [&](int64_t b, int64_t e) {
+    std::vector<float> xs(plane), ys(plane), line(nz + 2 * r, 0.0f);
+    for (int64_t cp = b; cp < e; ++cp)
+      smooth_plane(in, o + cp * plane, xs.data(), ys.data(), line.data(), g, r, nx, ny, nz,
+                   cp / nx, cp % nx);
+  });
+  return out;
 }
+
 
 // acc[0 .. C) += fields F (C planes of `cells`, shape n) at point xp by trilinear
 // interpolation between the cell centres `first` + i cell (sample's arithmetic, one point)

@@ -248,6 +248,40 @@ std::tuple<std::vector<int64_t>, std::vector<int64_t>, pybind11::bytes> pack_act
   return {lo, hi, pybind11::bytes(out)};
 }
 
+// out[b .. e) = the float32 values of the float16 bits low[i] | high[i] << 8: by c10::Half's
+// arithmetic, or on an x86 CPU with F16C by its conversion instruction, eight at a time (the
+// conversion is exact, so the values are the same; only a signalling NaN, which no encoder
+// here writes, comes out quieted)
+void from_half_scalar(const unsigned char* low, const unsigned char* high, float* out,
+                      int64_t b, int64_t e) {
+  for (int64_t i = b; i < e; ++i)
+    out[i] = static_cast<float>(
+        at::Half(static_cast<uint16_t>(low[i] | (high[i] << 8)), at::Half::from_bits()));
+}
+
+#if defined(__x86_64__) && defined(__GNUC__)
+__attribute__((target("avx,f16c"))) void from_half_f16c(const unsigned char* low,
+                                                         const unsigned char* high, float* out,
+                                                         int64_t b, int64_t e) {
+  int64_t i = b;
+  for (; i + 8 <= e; i += 8) {
+    const __m128i l = _mm_loadl_epi64(reinterpret_cast<const __m128i*>(low + i));
+    const __m128i h = _mm_loadl_epi64(reinterpret_cast<const __m128i*>(high + i));
+    _mm256_storeu_ps(out + i, _mm256_cvtph_ps(_mm_unpacklo_epi8(l, h)));
+  }
+  from_half_scalar(low, high, out, i, e);
+}
+#endif
+
+void from_half(const unsigned char* low, const unsigned char* high, float* out, int64_t b,
+               int64_t e) {
+#if defined(__x86_64__) && defined(__GNUC__)
+  static const bool f16c = __builtin_cpu_supports("f16c") && __builtin_cpu_supports("avx");
+  if (f16c) return from_half_f16c(low, high, out, b, e);
+#endif
+  from_half_scalar(low, high, out, b, e);
+}
+
 // ``count`` float32 values from their byte-shuffled float16 bytes (the inverse of pack_half)
 void unpack_half_into(const pybind11::bytes& raw, int64_t count, float* block) {
   char* data = nullptr;
@@ -257,10 +291,8 @@ void unpack_half_into(const pybind11::bytes& raw, int64_t count, float* block) {
     throw pybind11::value_error("a frame holds " + std::to_string(size / 2) +
                                 " values, its box " + std::to_string(count));
   const unsigned char* u = reinterpret_cast<const unsigned char*>(data);
-  at::parallel_for(0, count, 8192, [&](int64_t b, int64_t e) {
-    for (int64_t i = b; i < e; ++i)
-      block[i] = static_cast<float>(
-          at::Half(static_cast<uint16_t>(u[i] | (u[count + i] << 8)), at::Half::from_bits()));
+  at::parallel_for(0, count, 65536, [&](int64_t b, int64_t e) {
+    from_half(u, u + count, block, b, e);
   });
 }
 

@@ -7,6 +7,21 @@
 
 namespace {
 
+// out[c] = (A p)_c over cells [b, e) (Operator, below: kappa, the upper faces' coefficients
+// along x, y, z and p's strides; p and the coefficients have a stride's zeros below cell 0)
+GUIDE_CLONES
+void stencil_apply(const float* __restrict kp, const float* __restrict X,
+                   const float* __restrict Y, const float* __restrict Z,
+                   const float* __restrict p, float* __restrict out, int64_t Sx, int64_t Sy,
+                   int64_t b, int64_t e) {
+  for (int64_t c = b; c < e; ++c) {
+    const float pc = p[c];
+    out[c] = kp[c] * pc + ((X[c] * (pc - p[c + Sx]) + X[c - Sx] * (pc - p[c - Sx]))
+                           + (Y[c] * (pc - p[c + Sy]) + Y[c - Sy] * (pc - p[c - Sy]))
+                           + (Z[c] * (pc - p[c + 1]) + Z[c - 1] * (pc - p[c - 1])));
+  }
+}
+
 // A = -div(a grad) + a / L^2 on the cells, in gather form: (A p)_c = kappa_c p_c +
 // sum over the six faces of c of w_face (p_c - p_neighbour), w = a_face / h^2 and 0 where the
 // face is the grid's edge (Neumann). The coefficient of each cell's upper face along each
@@ -40,19 +55,14 @@ struct Operator {
   // out = A p over cells [b, e); p points into a buffer with pad() zeros before and after
   // its n cells
   void apply(const float* __restrict p, float* __restrict out, int64_t b, int64_t e) const {
-    const float *kp = kappa.data(), *X = wx.data() + sx, *Y = wy.data() + sx,
-                *Z = wz.data() + sx;
-    const int64_t Sx = sx, Sy = sy;
-    for (int64_t c = b; c < e; ++c) {
-      const float pc = p[c];
-      out[c] = kp[c] * pc + ((X[c] * (pc - p[c + Sx]) + X[c - Sx] * (pc - p[c - Sx]))
-                             + (Y[c] * (pc - p[c + Sy]) + Y[c - Sy] * (pc - p[c - Sy]))
-                             + (Z[c] * (pc - p[c + 1]) + Z[c - 1] * (pc - p[c - 1])));
-    }
+    stencil_apply(kappa.data(), wx.data() + sx, wy.data() + sx, wz.data() + sx, p, out, sx,
+                  sy, b, e);
   }
 };
 
 // sum of u w (float32 products) in float64 over [b, e), four partial sums in a fixed order
+// (each its own values in order, in either clone)
+GUIDE_CLONES
 double dot(const float* u, const float* w, int64_t b, int64_t e) {
   double s0 = 0.0, s1 = 0.0, s2 = 0.0, s3 = 0.0;
   int64_t c = b;
@@ -64,6 +74,25 @@ double dot(const float* u, const float* w, int64_t b, int64_t e) {
   }
   for (; c < e; ++c) s0 += static_cast<double>(u[c] * w[c]);
   return (s0 + s1) + (s2 + s3);
+}
+
+// x += alpha p, r -= alpha A p, z = r / diag over cells [b, e)
+GUIDE_CLONES
+void cg_step(float* __restrict x, float* __restrict r, float* __restrict z,
+             const float* __restrict p, const float* __restrict ap,
+             const float* __restrict diag, float alpha, int64_t b, int64_t e) {
+  for (int64_t c = b; c < e; ++c) {
+    x[c] += alpha * p[c];
+    r[c] -= alpha * ap[c];
+  }
+  for (int64_t c = b; c < e; ++c) z[c] = r[c] / diag[c];
+}
+
+// p = z + beta p over cells [b, e)
+GUIDE_CLONES
+void cg_direction(float* __restrict p, const float* __restrict z, float beta, int64_t b,
+                  int64_t e) {
+  for (int64_t c = b; c < e; ++c) p[c] = z[c] + beta * p[c];
 }
 
 // The cells in fixed blocks: each pass of the solve runs its blocks on torch's threads and
@@ -128,11 +157,7 @@ std::tuple<Tensor, int64_t, double> screened_poisson(Tensor a, Tensor rhs, doubl
     })[0];
     const float alpha = static_cast<float>(rz / pap);
     const auto sums = blocked<2>(n, [=](int64_t b, int64_t e) {
-      for (int64_t c = b; c < e; ++c) {
-        x[c] += alpha * p[c];
-        r[c] -= alpha * ap[c];
-      }
-      for (int64_t c = b; c < e; ++c) z[c] = r[c] / diag[c];
+      cg_step(x, r, z, p, ap, diag, alpha, b, e);
       return std::array<double, 2>{dot(r, r, b, e), dot(r, z, b, e)};
     });
     ++it;
@@ -140,7 +165,7 @@ std::tuple<Tensor, int64_t, double> screened_poisson(Tensor a, Tensor rhs, doubl
     if (res <= tolerance) break;
     const float beta = static_cast<float>(sums[1] / rz);
     blocked<0>(n, [=](int64_t b, int64_t e) {
-      for (int64_t c = b; c < e; ++c) p[c] = z[c] + beta * p[c];
+      cg_direction(p, z, beta, b, e);
       return std::array<double, 0>{};
     });
     rz = sums[1];

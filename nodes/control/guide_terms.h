@@ -78,6 +78,7 @@ void load_row(const BlockView& B, int64_t i, int64_t j, int64_t nz, float* row) 
 // The per-fine-cell terms of guide_sources over z cells [z0, z1) of one row: l, h the
 // preview's and the HR run's four fields (each a row of nz), w the region's weights; out a,
 // W e rate_x, |W e|, W phi_LR, W chi phi_HR, W chi phi_HR |u_LR - u_HR|.
+GUIDE_CLONES
 void source_terms(const float* __restrict l, const float* __restrict h,
                   const float* __restrict w, float* __restrict a, float* __restrict r,
                   float* __restrict t0, float* __restrict t1, float* __restrict t2,
@@ -254,6 +255,7 @@ inline float gradient_at(const float* psi, int64_t c, int64_t i, int64_t len, in
 // d psi / d axis over a row of cells from the rows of psi before (lo) and after (hi) them
 // along the axis: (hi - lo) / span, span the cell (one-sided, at the grid's faces) or twice it
 // (central), as torch.gradient
+GUIDE_CLONES
 void gradient_across(const float* __restrict lo, const float* __restrict hi, float* __restrict g,
                      int64_t len, float span) {
   for (int64_t k = 0; k < len; ++k) g[k] = (hi[k] - lo[k]) / span;
@@ -263,6 +265,7 @@ void gradient_across(const float* __restrict lo, const float* __restrict hi, flo
 // psi (0 without the position term), clamped here to ``fmax``; l the preview's four fields at
 // the row's cells (rows of ``lstride``), h the HR run's (rows of ``hstride``), w and s the
 // region's W and S; out d (rows of ``hstride``: dv, then S) and gs = |g| S.
+GUIDE_CLONES
 void velocity_row(float* __restrict g0, float* __restrict g1, float* __restrict g2,
                   const float* __restrict l, int64_t lstride, const float* __restrict h,
                   int64_t hstride, const float* __restrict w, const float* __restrict s,

@@ -142,7 +142,9 @@ def guide_record(time: float, step: int, spacing: float, grid: GuideGrid, fields
         hi = [b + s for b, s in zip(hi, fields.start)]
     message = {"time": time, "step": step, "spacing": spacing, "grid": grid.describe(),
                "encoding": ATTACHED, "box": [lo, hi], "attachment": name}
-    compressor = zstandard.ZstdCompressor(level=ZSTD_LEVEL, write_checksum=True)
+    # no zstd checksum: the MCAP attachment record's CRC covers these bytes, and the reader
+    # checks it (a frame's checksum was a quarter of its zstd decoding: 0.26 against 0.19 ms)
+    compressor = zstandard.ZstdCompressor(level=ZSTD_LEVEL)
     return message, compressor.compress(packed)
 
 
