@@ -13,6 +13,41 @@ inline float inside_walls(float x, float lo, float hi) {
   return std::isnan(m) ? m : (m > lo ? m : lo);
 }
 
+// The particles' cubes along one axis a, for particles [p0, p0 + n) (DEPOSIT_CHUNK at most):
+// ov[k * DEPOSIT_CHUNK + q] the overlap of particle p0 + q's cube with its k-th cell (0 for a
+// cell outside the grid) and id[...] that cell's index in the box, clamped into it
+// (deposit_inside's arithmetic, below, particle by particle; its own loop, so that it runs
+// over eight particles an instruction: GUIDE_CLONES). A cell index is taken from the float
+// clamped to [-1, n_a] first (a NaN to -1), so it fits an int32: every cell it moves lies
+// outside the grid either way and clamps to the same edge of the box.
+constexpr int64_t DEPOSIT_CHUNK = 256;
+
+GUIDE_CLONES
+void cube_axis(const float* __restrict X, const float* walls, int a, int64_t p0, int64_t n,
+               float flo, float fcell, float half_w, float fw, int K, int64_t n_a,
+               int64_t b_lo, int64_t b_hi, float* __restrict ov, int32_t* __restrict id) {
+  const float top = static_cast<float>(n_a);
+  const int32_t lo32 = static_cast<int32_t>(b_lo), hi32 = static_cast<int32_t>(b_hi);
+  const int32_t n32 = static_cast<int32_t>(n_a);
+  for (int k = 0; k < K; ++k) {
+    float* __restrict o = ov + k * DEPOSIT_CHUNK;
+    int32_t* __restrict d = id + k * DEPOSIT_CHUNK;
+    for (int64_t q = 0; q < n; ++q) {
+      const float x = X[3 * (p0 + q) + a];
+      const float xa = walls ? inside_walls(x, walls[a], walls[3 + a]) : x;
+      const float u = (xa - flo) / fcell - half_w;
+      const float c = std::floor(u) + static_cast<float>(k);
+      float ol = std::min(u + fw, c + 1.0f) - std::max(u, c);
+      ol = ol > 0.0f ? ol : 0.0f;
+      const float cc = c >= 0.0f ? (c < top ? c : top) : -1.0f;
+      const int32_t i = static_cast<int32_t>(cc);
+      const bool inside = i >= 0 && i < n32;
+      o[q] = ol * (inside ? 1.0f : 0.0f);
+      d[q] = std::min(std::max(i, lo32), hi32) - lo32;
+    }
+  }
+}
+
 // (4, nx, ny, nz): phi and M of particles deposited as cubes of side w cells by their exact
 // overlaps with the cells (GuideGrid.deposit's float32 operations in its order: per particle,
 // its K^3 cells in C order, so every cell's sum is the torch path's index_add_ order; the two
@@ -57,35 +92,35 @@ Tensor deposit_inside(Tensor x, Tensor v, std::vector<double> lo, double cell, d
   for (int64_t half = hb; half < he; ++half) {
   float* o = half_grids[half];
   std::fill(o, o + 4 * cells, 0.0f);
+  std::vector<float> ovs(3 * K * DEPOSIT_CHUNK);
+  std::vector<int32_t> ids(3 * K * DEPOSIT_CHUNK);
   std::vector<float> ov(3 * K);
   std::vector<int64_t> id(3 * K);
-  for (int64_t p = bounds[half]; p < bounds[half + 1]; ++p) {
-    for (int a = 0; a < 3; ++a) {
-      const float xa = walls ? inside_walls(X[3 * p + a], walls[a], walls[3 + a]) : X[3 * p + a];
-      const float u = (xa - flo[a]) / fcell - half_w;
-      const float first = std::floor(u);
-      for (int k = 0; k < K; ++k) {
-        const float c = first + static_cast<float>(k);
-        float ol = std::min(u + fw, c + 1.0f) - std::max(u, c);
-        ol = ol > 0.0f ? ol : 0.0f;
-        const int64_t i = static_cast<int64_t>(c);
-        const bool inside = i >= 0 && i < shape[a];
-        ov[a * K + k] = ol * (inside ? 1.0f : 0.0f);
-        id[a * K + k] = std::min(std::max<int64_t>(i, b_lo[a]), b_hi[a]) - b_lo[a];
-      }
-    }
-    // a cell the cube does not overlap along some axis would add a zero (+-0 to a sum that
-    // starts at +0 and so never is -0: nothing), so it is skipped
-    const float vals[4] = {1.0f, V[3 * p], V[3 * p + 1], V[3 * p + 2]};
-    for (int kx = 0; kx < K; ++kx) {
-      if (ov[kx] == 0.0f) continue;
-      for (int ky = 0; ky < K; ++ky) {
-        if (ov[K + ky] == 0.0f) continue;
-        for (int kz = 0; kz < K; ++kz) {
-          if (ov[2 * K + kz] == 0.0f) continue;
-          const int64_t flat = (id[kx] * box[4] + id[K + ky]) * box[5] + id[2 * K + kz];
-          const float wt = (ov[kx] * ov[K + ky]) * ov[2 * K + kz];
-          for (int ch = 0; ch < 4; ++ch) o[ch * cells + flat] += wt * vals[ch];
+  for (int64_t p0 = bounds[half]; p0 < bounds[half + 1]; p0 += DEPOSIT_CHUNK) {
+    const int64_t n = std::min(DEPOSIT_CHUNK, bounds[half + 1] - p0);
+    for (int a = 0; a < 3; ++a)
+      cube_axis(X, walls, a, p0, n, flo[a], fcell, half_w, fw, K, shape[a], b_lo[a], b_hi[a],
+                ovs.data() + a * K * DEPOSIT_CHUNK, ids.data() + a * K * DEPOSIT_CHUNK);
+    for (int64_t q = 0; q < n; ++q) {
+      const int64_t p = p0 + q;
+      for (int a = 0; a < 3; ++a)
+        for (int k = 0; k < K; ++k) {
+          ov[a * K + k] = ovs[(a * K + k) * DEPOSIT_CHUNK + q];
+          id[a * K + k] = ids[(a * K + k) * DEPOSIT_CHUNK + q];
+        }
+      // a cell the cube does not overlap along some axis would add a zero (+-0 to a sum that
+      // starts at +0 and so never is -0: nothing), so it is skipped
+      const float vals[4] = {1.0f, V[3 * p], V[3 * p + 1], V[3 * p + 2]};
+      for (int kx = 0; kx < K; ++kx) {
+        if (ov[kx] == 0.0f) continue;
+        for (int ky = 0; ky < K; ++ky) {
+          if (ov[K + ky] == 0.0f) continue;
+          for (int kz = 0; kz < K; ++kz) {
+            if (ov[2 * K + kz] == 0.0f) continue;
+            const int64_t flat = (id[kx] * box[4] + id[K + ky]) * box[5] + id[2 * K + kz];
+            const float wt = (ov[kx] * ov[K + ky]) * ov[2 * K + kz];
+            for (int ch = 0; ch < 4; ++ch) o[ch * cells + flat] += wt * vals[ch];
+          }
         }
       }
     }
