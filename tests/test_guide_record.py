@@ -66,7 +66,8 @@ def test_every_float16_bit_pattern_unpacks_as_numpy_converts_it(count, monkeypat
     """The native unpacking (the CPU's conversion instruction, eight at a time, where it has
     one; the tail one by one) against numpy's float16 -> float32 over every bit pattern, in a
     shuffled order: the same float32 bits, infinities, subnormals and -0 included; a NaN stays
-    a NaN with its sign (a signalling one may come out quieted)."""
+    a NaN with its sign (a signalling one comes out quieted, as c10::Half's scalar
+    conversion quiets it)."""
     halves = torch.randperm(65536, generator=torch.Generator().manual_seed(count))[:count]
     bits = halves.numpy().astype("<u2")
     raw = np.ascontiguousarray(bits.view(np.uint8).reshape(-1, 2).T).tobytes()

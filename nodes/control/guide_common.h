@@ -19,11 +19,13 @@
 #endif
 
 // A per-cell loop compiled twice, for AVX2 and the baseline, the CPU picking at load time
-// (GCC's target_clones): twice the values an instruction where the CPU has AVX2. Each value
-// takes the same IEEE operations either way (no fused multiply-add: the builds take
-// -ffp-contract=off, and FMA is not in the AVX2 clone; no sum is reordered), so both clones
-// give the same bits, on any machine.
-#if defined(__x86_64__) && defined(__GNUC__) && !defined(__clang__)
+// (GCC's target_clones, through an ifunc: glibc on ELF): twice the values an instruction
+// where the CPU has AVX2. Each value takes the same IEEE operations either way (no fused
+// multiply-add: the builds take -ffp-contract=off, and FMA is not in the AVX2 clone; no sum
+// is reordered), so both clones give the same bits on any machine, a NaN's payload and sign
+// apart (the operands' order can pick another NaN).
+#if defined(__x86_64__) && defined(__GNUC__) && !defined(__clang__) && defined(__ELF__) && \
+    defined(__GLIBC__)
 #define GUIDE_CLONES __attribute__((target_clones("avx2", "default")))
 #else
 #define GUIDE_CLONES

@@ -16,33 +16,41 @@ inline float inside_walls(float x, float lo, float hi) {
 // The particles' cubes along one axis a, for particles [p0, p0 + n) (DEPOSIT_CHUNK at most):
 // ov[k * DEPOSIT_CHUNK + q] the overlap of particle p0 + q's cube with its k-th cell (0 for a
 // cell outside the grid) and id[...] that cell's index in the box, clamped into it
-// (deposit_inside's arithmetic, below, particle by particle; its own loop, so that it runs
-// over eight particles an instruction: GUIDE_CLONES). A cell index is taken from the float
-// clamped to [-1, n_a] first (a NaN to -1), so it fits an int32: every cell it moves lies
-// outside the grid either way and clamps to the same edge of the box.
+// (deposit_inside's arithmetic, below, particle by particle, in loops of their own that the
+// AVX2 clone runs over eight particles an instruction: GUIDE_CLONES). A cell index is taken
+// from the float clamped to [-1, n_a] first (a NaN to -1), so that it fits an int32: the
+// overlaps and whether a cell is inside the grid are the same as by the unclamped int64; the
+// id differs only for a cell at or beyond 2^63 cells or +inf (its overlap 0, so never used).
 constexpr int64_t DEPOSIT_CHUNK = 256;
 
 GUIDE_CLONES
 void cube_axis(const float* __restrict X, const float* walls, int a, int64_t p0, int64_t n,
                float flo, float fcell, float half_w, float fw, int K, int64_t n_a,
                int64_t b_lo, int64_t b_hi, float* __restrict ov, int32_t* __restrict id) {
+  float u[DEPOSIT_CHUNK];
+  if (walls) {
+    const float wl = walls[a], wh = walls[3 + a];
+    for (int64_t q = 0; q < n; ++q)
+      u[q] = (inside_walls(X[3 * (p0 + q) + a], wl, wh) - flo) / fcell - half_w;
+  } else {
+    for (int64_t q = 0; q < n; ++q) u[q] = (X[3 * (p0 + q) + a] - flo) / fcell - half_w;
+  }
   const float top = static_cast<float>(n_a);
   const int32_t lo32 = static_cast<int32_t>(b_lo), hi32 = static_cast<int32_t>(b_hi);
   const int32_t n32 = static_cast<int32_t>(n_a);
   for (int k = 0; k < K; ++k) {
     float* __restrict o = ov + k * DEPOSIT_CHUNK;
     int32_t* __restrict d = id + k * DEPOSIT_CHUNK;
+    const float fk = static_cast<float>(k);
     for (int64_t q = 0; q < n; ++q) {
-      const float x = X[3 * (p0 + q) + a];
-      const float xa = walls ? inside_walls(x, walls[a], walls[3 + a]) : x;
-      const float u = (xa - flo) / fcell - half_w;
-      const float c = std::floor(u) + static_cast<float>(k);
-      float ol = std::min(u + fw, c + 1.0f) - std::max(u, c);
+      const float uq = u[q];
+      const float c = std::floor(uq) + fk;
+      float ol = std::min(uq + fw, c + 1.0f) - std::max(uq, c);
       ol = ol > 0.0f ? ol : 0.0f;
       const float cc = c >= 0.0f ? (c < top ? c : top) : -1.0f;
       const int32_t i = static_cast<int32_t>(cc);
       const bool inside = i >= 0 && i < n32;
-      o[q] = ol * (inside ? 1.0f : 0.0f);
+      o[q] = inside ? ol : 0.0f;      // ol * (inside ? 1 : 0): ol is finite and >= +0
       d[q] = std::min(std::max(i, lo32), hi32) - lo32;
     }
   }
@@ -69,6 +77,8 @@ Tensor deposit_inside(Tensor x, Tensor v, std::vector<double> lo, double cell, d
   for (int a = 0; a < 3; ++a)
     TORCH_CHECK(box[a] >= 0 && box[3 + a] >= 1 && box[a] + box[3 + a] <= shape[a],
                 "box: cells outside the grid");
+  for (int a = 0; a < 3; ++a)
+    TORCH_CHECK(shape[a] < (int64_t{1} << 30), "shape: fewer than 2^30 cells along an axis");
   x = x.contiguous();
   v = v.contiguous();
   const int64_t N = x.size(0), cells = box[3] * box[4] * box[5];

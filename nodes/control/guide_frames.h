@@ -249,9 +249,9 @@ std::tuple<std::vector<int64_t>, std::vector<int64_t>, pybind11::bytes> pack_act
 }
 
 // out[b .. e) = the float32 values of the float16 bits low[i] | high[i] << 8: by c10::Half's
-// arithmetic, or on an x86 CPU with F16C by its conversion instruction, eight at a time (the
-// conversion is exact, so the values are the same; only a signalling NaN, which no encoder
-// here writes, comes out quieted)
+// arithmetic, or on an x86 CPU with F16C by its conversion instruction, eight at a time: the
+// same bits for all 65 536 patterns (c10::Half quiets a signalling NaN as the instruction
+// does; numpy keeps it signalling)
 void from_half_scalar(const unsigned char* low, const unsigned char* high, float* out,
                       int64_t b, int64_t e) {
   for (int64_t i = b; i < e; ++i)
