@@ -13,6 +13,7 @@ bars.
     python bench/control.py --bound noise            # + only the re-run noise (cheaper)
     python bench/control.py --only guided            # no control and guided only
     python bench/control.py --set match.position_time=0.2     # a variant (sphgraph demo --set)
+    python bench/control.py --pool bench/results/control_obstacle_*.json   # rounds pooled
 
 Bars: on the obstacle dam break, guided matching >= 2x closer to the preview than no control
 for <= 10 % extra wall time (interleaved); on the splash, no control mode further from the
@@ -106,6 +107,30 @@ def bars(scene: str, report: dict, timing: dict | None) -> list[str]:
     return lines
 
 
+def pooled(paths: list[str], resamples: int = 10_000) -> dict:
+    """The guided run's extra wall time over the interleaved pairs of several bench.json
+    rounds: the median of every pair's overhead with its 95 % bootstrap interval (the pairs
+    resampled with a fixed seed, so the figures repeat), and how many rounds met the bar's
+    own measure (fastest against fastest). Each pair runs its two runs back to back, so the
+    VM's drift between rounds cancels within a pair; pooled, the rounds' scatter averages out
+    where a single round's fastest runs need not."""
+    import random
+    pairs, held, rounds = [], 0, 0
+    for path in paths:
+        timing = json.loads(Path(path).read_text()).get("interleaved")
+        if not timing or not timing.get("pair_wall_overheads"):
+            raise SystemExit(f"{path}: no interleaved timing (a round made with --interleave N)")
+        pairs += timing["pair_wall_overheads"]
+        rounds += 1
+        held += timing["wall_overhead"] <= 0.10
+    draw = random.Random(0)
+    medians = sorted(statistics.median(draw.choices(pairs, k=len(pairs)))
+                     for _ in range(resamples))
+    return {"rounds": rounds, "rounds_met": held, "pairs": len(pairs),
+            "median_pair_overhead": statistics.median(pairs),
+            "interval_95": [medians[int(0.025 * resamples)], medians[int(0.975 * resamples)]]}
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--scene", action="append", choices=SCENES,
@@ -122,7 +147,17 @@ def main() -> int:
     ap.add_argument("--bound", nargs="?", const="oracle", choices=("oracle", "noise"),
                     help="also the preview re-run noise and the velocity oracle (noise: the "
                     "re-run only)")
+    ap.add_argument("--pool", nargs="+", metavar="BENCH.json",
+                    help="run nothing: pool the interleaved pairs of these rounds (pooled)")
     args = ap.parse_args()
+    if args.pool:
+        p = pooled(args.pool)
+        low, high = p["interval_95"]
+        print(f"{p['pairs']} interleaved pairs from {p['rounds']} rounds: the guided run's "
+              f"extra wall time {100 * p['median_pair_overhead']:+.1f} % (median; 95 % "
+              f"interval {100 * low:+.1f} to {100 * high:+.1f} %); fastest against fastest "
+              f"<= 10 % in {p['rounds_met']} of {p['rounds']} rounds")
+        return 0
     scenes = args.scene or [s for s in DIVERGENT if s in SCENES]
     summary = {}
     for scene in scenes:

@@ -143,3 +143,29 @@ def test_the_obstacle_bar_reads_the_fastest_runs_and_shows_the_spread(walls, met
     assert f"{100 * fastest:+.1f} % wall" in line
     assert f"medians {100 * median:+.1f} %" in line
     assert f"pair by pair {100 * min(pairs):+.1f} to {100 * max(pairs):+.1f} %" in line
+
+
+def test_pooled_rounds_give_the_median_pair_and_an_interval_around_it(tmp_path):
+    """--pool: every round's pairs in one median (worked out by hand here), a bootstrap
+    interval that holds it and repeats run to run (a fixed seed), the rounds that met the
+    bar's own measure counted; a round without interleaved timing is a clear error."""
+    bench = _control_bench()
+    rounds = [{"hr": [5.0, 5.2], "hr_guided": [5.3, 5.9]},       # fastest +6 %: met
+              {"hr": [4.0, 4.4], "hr_guided": [4.5, 4.6]}]       # fastest +12.5 %: not met
+    paths = []
+    for n, walls in enumerate(rounds):
+        times = {k: [{"wall_s": w, "cpu_s": w} for w in v] for k, v in walls.items()}
+        path = tmp_path / f"round{n}.json"
+        path.write_text(json.dumps({"interleaved": {"runs": times, **bench.overheads(times)}}))
+        paths.append(str(path))
+    pairs = sorted([5.3 / 5.0 - 1, 5.9 / 5.2 - 1, 4.5 / 4.0 - 1, 4.6 / 4.4 - 1])
+    p = bench.pooled(paths, resamples=2000)
+    assert p["pairs"] == 4 and p["rounds"] == 2 and p["rounds_met"] == 1
+    assert p["median_pair_overhead"] == pytest.approx((pairs[1] + pairs[2]) / 2)
+    low, high = p["interval_95"]
+    assert pairs[0] <= low <= p["median_pair_overhead"] <= high <= pairs[-1]
+    assert bench.pooled(paths, resamples=2000) == p
+    bare = tmp_path / "bare.json"
+    bare.write_text(json.dumps({"runs": {}}))
+    with pytest.raises(SystemExit, match="bare.json: no interleaved timing"):
+        bench.pooled([str(bare)])
