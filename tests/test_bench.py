@@ -169,3 +169,42 @@ def test_pooled_rounds_give_the_median_pair_and_an_interval_around_it(tmp_path):
     bare.write_text(json.dumps({"runs": {}}))
     with pytest.raises(SystemExit, match="bare.json: no interleaved timing"):
         bench.pooled([str(bare)])
+
+
+def _distance_check():
+    """bench/distance_check.py, a script, imported as a module."""
+    import importlib.util
+    from pathlib import Path
+    path = Path(__file__).resolve().parents[1] / "bench" / "distance_check.py"
+    spec = importlib.util.spec_from_file_location("bench_distance_check", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_the_independent_check_deposits_cubes_by_their_exact_overlaps():
+    """A lattice of cubes tiling a box gives each cell of the check's own grid the box's
+    overlap with it over the box's volume (worked out by hand, per axis); cubes beyond the
+    tank are moved inside it first; the smoothing keeps the volume away from the grid's
+    edges and sigma 0 leaves the field as it is."""
+    import numpy as np
+    check = _distance_check()
+    side, n = 0.1, 4                                          # a 0.4 m box of 64 cubes
+    centres = (np.arange(n) + 0.5) * side
+    x = np.stack(np.meshgrid(centres, centres, centres, indexing="ij"), -1).reshape(-1, 3)
+    cell, lo, shape = 0.07, np.array([-0.05, -0.05, -0.05]), (8, 8, 8)
+    g = check.cube_occupancy(x + 0.1, side, lo, cell, shape, None)
+    edges = lo[0] + cell * np.arange(9)
+    per_axis = np.clip(np.minimum(edges[1:], 0.5) - np.maximum(edges[:-1], 0.1), 0, None) / 0.4
+    want = per_axis[:, None, None] * per_axis[None, :, None] * per_axis[None, None, :]
+    assert np.allclose(g, want, atol=1e-12) and abs(g.sum() - 1.0) < 1e-12
+    tank = (np.zeros(3), np.full(3, 0.4))
+    beyond = np.array([[-1.0, 0.2, 0.2], [0.2, 0.2, 7.0]])          # beyond two walls
+    inside = np.array([[0.05, 0.2, 0.2], [0.2, 0.2, 0.35]])          # against them
+    assert np.allclose(check.cube_occupancy(beyond, side, lo, cell, shape, tank),
+                       check.cube_occupancy(inside, side, lo, cell, shape, None))
+    blob = np.zeros((30, 30, 30))
+    blob[12:18, 12:18, 12:18] = 1.0
+    smooth = check.gaussian(blob, 1.5)
+    assert abs(smooth.sum() - blob.sum()) < 1e-9 and smooth.max() < 1.0
+    assert check.gaussian(blob, 0) is blob
