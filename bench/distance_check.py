@@ -27,6 +27,7 @@ import numpy as np
 
 from sphgraph.runtime.compare.reading import open_run, read_frames
 from sphgraph.runtime.compare.scene import graph_spacing, tank_box
+from sphgraph.runtime.errors import CommandError
 
 RUNS = ("hr", "hr_standard", "hr_blended", "hr_guided")
 JITTER = "bound/lr_jitter"          # sphgraph bench control-bound --jitter's re-run
@@ -107,7 +108,14 @@ def main() -> int:
     ap.add_argument("--sigma", type=float, default=0.045,
                     help="Gaussian smoothing [m] (0: unsmoothed cells)")
     args = ap.parse_args()
-    r = distances(args.demo, args.cell, args.sigma)
+    if args.cell <= 0 or args.sigma < 0:
+        print("distance_check: --cell must be > 0 and --sigma >= 0", file=sys.stderr)
+        return 2
+    try:
+        r = distances(args.demo, args.cell, args.sigma)
+    except CommandError as e:
+        print(f"distance_check: {e}", file=sys.stderr)
+        return 2
     d = r["distance"]
     print(f"{r['frames']} frames, cells {r['cell']} m, sigma {r['sigma']} m")
     for name, value in d.items():
