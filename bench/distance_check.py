@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from sphgraph.runtime.compare.reading import open_run, read_frames
+from sphgraph.runtime.compare.reading import iter_frames, open_run
 from sphgraph.runtime.compare.scene import graph_spacing, tank_box
 from sphgraph.runtime.errors import CommandError
 
@@ -91,7 +91,7 @@ def distances(demo: Path, cell: float, sigma: float) -> dict:
             raise SystemExit(f"{demo}/{name}/run.mcap: its graph gives no particle spacing")
         fields[name] = {round(f.time, 6): gaussian(cube_occupancy(f.x, spacing, lo, cell, shape,
                                                                   tank), sigma / cell)
-                        for f in read_frames(demo / name / "run.mcap")}
+                        for f in iter_frames(logs[name])}
     common = sorted(set.intersection(*(set(f) for f in fields.values())))
     if not common:
         raise SystemExit(f"{demo}: the runs share no frame times")

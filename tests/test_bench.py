@@ -107,15 +107,19 @@ def test_validation_rejects_bad_options(capsys):
     assert cli_main(["bench", "validation", "--hydro-levels", "huge"]) == 2
 
 
-def _control_bench():
-    """bench/control.py, a script, imported as a module."""
+def _bench_script(name: str):
+    """bench/NAME.py, a script, imported as a module."""
     import importlib.util
     from pathlib import Path
-    path = Path(__file__).resolve().parents[1] / "bench" / "control.py"
-    spec = importlib.util.spec_from_file_location("bench_control", path)
+    path = Path(__file__).resolve().parents[1] / "bench" / f"{name}.py"
+    spec = importlib.util.spec_from_file_location(f"bench_{name}", path)
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
     return module
+
+
+def _control_bench():
+    return _bench_script("control")
 
 
 @pytest.mark.parametrize("walls, met", [
@@ -171,24 +175,13 @@ def test_pooled_rounds_give_the_median_pair_and_an_interval_around_it(tmp_path):
         bench.pooled([str(bare)])
 
 
-def _distance_check():
-    """bench/distance_check.py, a script, imported as a module."""
-    import importlib.util
-    from pathlib import Path
-    path = Path(__file__).resolve().parents[1] / "bench" / "distance_check.py"
-    spec = importlib.util.spec_from_file_location("bench_distance_check", path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
 def test_the_independent_check_deposits_cubes_by_their_exact_overlaps():
     """A lattice of cubes tiling a box gives each cell of the check's own grid the box's
     overlap with it over the box's volume (worked out by hand, per axis); cubes beyond the
     tank are moved inside it first; the smoothing keeps the volume away from the grid's
     edges and sigma 0 leaves the field as it is."""
     import numpy as np
-    check = _distance_check()
+    check = _bench_script("distance_check")
     side, n = 0.1, 4                                          # a 0.4 m box of 64 cubes
     centres = (np.arange(n) + 0.5) * side
     x = np.stack(np.meshgrid(centres, centres, centres, indexing="ij"), -1).reshape(-1, 3)

@@ -398,38 +398,34 @@ std::tuple<Tensor, int64_t, double> sample_apply(Tensor f, Tensor x, Tensor v,
   const float fcell = static_cast<float>(cell);
   float first[3];
   for (int a = 0; a < 3; ++a) first[a] = static_cast<float>(lo[a] + 0.5 * cell);
+  // per chunk of particles: the count in range, the largest |dv|^2, whether one was NaN
+  struct Tally {
+    int64_t count = 0;
+    float top = 0.0f;
+    bool nan = false;
+    void add(const Tally& t) {
+      count += t.count;
+      top = t.top > top ? t.top : top;
+      nan = nan || t.nan;
+    }
+  };
   const int64_t chunk = 4096, chunks = (N + chunk - 1) / chunk;
-  std::vector<int64_t> counts(chunks, 0);
-  std::vector<float> largest(chunks, 0.0f);
-  std::vector<char> nan(chunks, 0);
+  std::vector<Tally> tallies(chunks);
   at::parallel_for(0, chunks, 1, [&](int64_t cb, int64_t ce) {
     for (int64_t q = cb; q < ce; ++q) {
-      int64_t count = 0;
-      float top = 0.0f;
-      bool any_nan = false;
+      Tally& t = tallies[q];
       for (int64_t p = q * chunk; p < std::min(N, (q + 1) * chunk); ++p) {
         float d[4] = {0.0f, 0.0f, 0.0f, 0.0f};
         trilinear(F, 4, n, cells, first, fcell, X + 3 * p, d);
         for (int a = 0; a < 3; ++a) o[3 * p + a] = V[3 * p + a] + d[a];
-        count += d[3] > 0.0f;
         const float m = (d[0] * d[0] + d[1] * d[1]) + d[2] * d[2];
-        any_nan = any_nan || std::isnan(m);
-        top = m > top ? m : top;
+        t.add({d[3] > 0.0f, m, std::isnan(m)});
       }
-      counts[q] = count;
-      largest[q] = top;
-      nan[q] = any_nan;
     }
   });
-  int64_t count = 0;
-  float top = 0.0f;
-  bool any_nan = false;
-  for (int64_t q = 0; q < chunks; ++q) {
-    count += counts[q];
-    top = largest[q] > top ? largest[q] : top;
-    any_nan = any_nan || nan[q];
-  }
-  return {out, count, any_nan ? std::nan("") : static_cast<double>(top)};
+  Tally total;
+  for (const Tally& t : tallies) total.add(t);
+  return {out, total.count, total.nan ? std::nan("") : static_cast<double>(total.top)};
 }
 
 // (2, nx, ny, nz) float32: W and S of the match points (x (K, 3), radius (K), weight (K), all
