@@ -32,6 +32,8 @@ __all__ = [
     "pointcloud_message",
     "decode_pointcloud",
     "scene_update_spheres",
+    "scene_update_of_spheres",
+    "sphere_primitives",
     "scene_update_triangles",
     "scalar_series_schema",
     "time_to_foxglove",
@@ -602,6 +604,44 @@ def _rgba(color: Sequence[float]) -> dict[str, float]:
     return {"r": r, "g": g, "b": b, "a": a}
 
 
+def sphere_primitives(
+    centers: Any,
+    diameter: float | Any,
+    color: Sequence[float] = (1.0, 0.3, 0.1, 1.0),
+) -> list[dict[str, Any]]:
+    """``foxglove.SpherePrimitive`` s at ``centers`` ((N, 3) array-like, numpy or torch) with
+    ``diameter`` (scalar or (N,)) and RGBA ``color``: the list of :func:`scene_update_spheres`,
+    for a caller that keeps it while its spheres stay put (building it is most of a frame's
+    cost: 1.7 ms for 630 spheres, 2-core VM)."""
+    if hasattr(centers, "detach"):
+        centers = centers.detach().cpu().numpy()
+    c = np.asarray(centers, dtype=np.float64).reshape(-1, 3)
+    if hasattr(diameter, "detach"):
+        diameter = diameter.detach().cpu().numpy()
+    d = np.broadcast_to(np.asarray(diameter, dtype=np.float64), (len(c),))
+    rgba = _rgba(color)
+    return [     # Python floats from tolist(): indexing numpy arrays per value is 4x slower
+        {
+            "pose": {
+                "position": {"x": px, "y": py, "z": pz},
+                "orientation": {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0},
+            },
+            "size": {"x": di, "y": di, "z": di},
+            "color": dict(rgba),
+        }
+        for (px, py, pz), di in zip(c.tolist(), d.tolist())
+    ]
+
+
+def scene_update_of_spheres(time: float, entity_id: str, spheres: list[dict[str, Any]],
+                            frame_id: str = "world") -> dict[str, Any]:
+    """A ``foxglove.SceneUpdate`` with one entity ``entity_id`` made of ``spheres`` (from
+    :func:`sphere_primitives`; the list is read, not changed). The entity replaces any earlier
+    one with the same id and never expires (zero lifetime)."""
+    return {"deletions": [], "entities": [_scene_entity(time, entity_id, frame_id,
+                                                        spheres=spheres)]}
+
+
 def scene_update_spheres(
     time: float,
     entity_id: str,
@@ -614,26 +654,8 @@ def scene_update_spheres(
     ((N, 3) array-like, numpy or torch) with ``diameter`` (scalar or (N,)) and RGBA ``color``.
     The entity replaces any earlier one with the same id and never expires (zero lifetime).
     Every field the schema marks required is filled."""
-    if hasattr(centers, "detach"):
-        centers = centers.detach().cpu().numpy()
-    c = np.asarray(centers, dtype=np.float64).reshape(-1, 3)
-    if hasattr(diameter, "detach"):
-        diameter = diameter.detach().cpu().numpy()
-    d = np.broadcast_to(np.asarray(diameter, dtype=np.float64), (len(c),))
-    rgba = _rgba(color)
-    spheres = [     # Python floats from tolist(): indexing numpy arrays per value is 4x slower
-        {
-            "pose": {
-                "position": {"x": px, "y": py, "z": pz},
-                "orientation": {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0},
-            },
-            "size": {"x": di, "y": di, "z": di},
-            "color": dict(rgba),
-        }
-        for (px, py, pz), di in zip(c.tolist(), d.tolist())
-    ]
-    return {"deletions": [], "entities": [_scene_entity(time, entity_id, frame_id,
-                                                        spheres=spheres)]}
+    return scene_update_of_spheres(time, entity_id, sphere_primitives(centers, diameter, color),
+                                   frame_id)
 
 
 def scene_update_triangles(

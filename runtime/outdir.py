@@ -207,7 +207,11 @@ def _same_file(fd: int, path: Path) -> bool:
 # Files that fail cleanly
 
 
-_DEFERRED = (signal.SIGINT, signal.SIGTERM)
+_DEFERRED = (int(signal.SIGINT), int(signal.SIGTERM))
+try:  # signal's C functions without its enum conversions: 3 us a deferred write, not 30
+    import _signal as _handlers
+except ImportError:  # pragma: no cover - an interpreter without the C module
+    _handlers = signal
 
 
 @contextlib.contextmanager
@@ -220,22 +224,27 @@ def interrupts_deferred():
         yield
         return
     try:
-        previous = {s: signal.getsignal(s) for s in _DEFERRED}
+        previous = [(s, _handlers.getsignal(s)) for s in _DEFERRED]
     except (ValueError, OSError):  # pragma: no cover - no signal support
         yield
         return
-    held = [s for s, h in previous.items() if h is not None]  # None: installed from C
+    held = [(s, h) for s, h in previous if h is not None]  # None: installed from C
     pending: list[int] = []
-    for s in held:
-        signal.signal(s, lambda signum, frame: pending.append(signum))
+
+    def hold(signum, frame):
+        pending.append(signum)
+
+    for s, _ in held:
+        _handlers.signal(s, hold)
     try:
         yield
     finally:
-        for s in held:
-            signal.signal(s, previous[s])
+        for s, h in held:
+            _handlers.signal(s, h)
+        handlers = dict(held)
         for s in dict.fromkeys(pending):
-            handler = previous[s]
-            if handler is signal.SIG_DFL:
+            handler = handlers[s]
+            if handler == signal.SIG_DFL:
                 os.kill(os.getpid(), s)
             elif callable(handler):
                 handler(s, None)  # default_int_handler raises KeyboardInterrupt

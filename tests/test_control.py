@@ -502,6 +502,50 @@ def test_advected_points_move_with_their_sampled_velocity(tmp_path):
     assert float(tr.x[0, 0, 1] - tr.x[-1, 0, 1]) > 0.015          # the drop carried it down
 
 
+def _sphere_frames(path):
+    """(time, centres (K, 3)) of every /match_points frame of a run log."""
+    return [(t, torch.tensor([[s["pose"]["position"][a] for a in "xyz"]
+                              for s in m["entities"][0]["spheres"]], dtype=torch.float64))
+            for _, t, m in recover_messages(path, "/match_points")]
+
+
+def test_match_point_spheres_follow_advected_points_and_stay_with_fixed_ones(tmp_path):
+    """The /match_points frames draw the points where they are at each frame: advected points
+    at their keyframe positions of that time, fixed ones at their place every frame (the
+    recorder keeps one list of spheres while the points do not change)."""
+    g = resolved(ROOT_GRAPHS / "splash_preview.json")
+    for n in g["nodes"]:
+        if n["id"] == "place":
+            n["params"] = {"strategy": "points", "advect": True,
+                           "points": [{"x": [0.1, 0.2, 0.1], "radius": 0.03},
+                                      {"x": [0.08, 0.05, 0.1], "radius": 0.02}]}
+        if n["id"] == "record":
+            n["params"].update(rate=0.0, fps=500.0)
+    fixed = copy.deepcopy(g)
+    g["edges"] = [e for e in g["edges"] if e["to"] != "record.points"] + [
+        {"from": "state.points", "to": "record.points"}, {"from": "solver.dt", "to": "record.dt"}]
+    g["state"]["points"] = {"init": "place.points", "next": "record.points"}
+    run_graph(graph_from_dict(g, "adv"), out=tmp_path / "adv", until=0.02, progress=False)
+    log = tmp_path / "adv" / "run.mcap"
+    tr = track_from_messages([(t, m) for _, t, m in recover_messages(log, "/keyframes")])
+    frames = _sphere_frames(log)
+    assert len(frames) >= 5
+    for t, centres in frames:
+        k = int(torch.argmin((tr.times - t).abs()))
+        assert abs(float(tr.times[k]) - t) < 1e-9
+        assert torch.allclose(centres, tr.x[k].double(), atol=1e-6)
+    assert float(frames[0][1][0, 1] - frames[-1][1][0, 1]) > 0.01      # it moved down
+    for n in fixed["nodes"]:
+        if n["id"] == "place":
+            n["params"]["advect"] = False
+    run_graph(graph_from_dict(fixed, "fixed"), out=tmp_path / "fixed", until=0.02,
+              progress=False)
+    frames = _sphere_frames(tmp_path / "fixed" / "run.mcap")
+    want = torch.tensor([[0.1, 0.2, 0.1], [0.08, 0.05, 0.1]], dtype=torch.float64)
+    assert len(frames) >= 5
+    assert all(torch.allclose(c, want, atol=1e-6) for _, c in frames)
+
+
 def test_advect_without_state_is_a_clear_error(tmp_path):
     g = resolved(ROOT_GRAPHS / "splash_preview.json")
     for n in g["nodes"]:

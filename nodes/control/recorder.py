@@ -30,7 +30,8 @@ from sphgraph.nodes.control.points import MATCH_POINTS, MatchPoints
 from sphgraph.nodes.control.sampling import C1_DEFAULT, C2_DEFAULT, sample_points
 from sphgraph.nodes.errors import NodeError
 from sphgraph.nodes.frames import FrameClock
-from sphgraph.nodes.schemas import SCENEUPDATE_SCHEMA, scene_update_spheres
+from sphgraph.nodes.schemas import SCENEUPDATE_SCHEMA, scene_update_of_spheres, \
+    sphere_primitives
 from sphgraph.nodes.topics import GUIDE_TOPIC, KEYFRAME_TOPIC, MATCH_POINTS_TOPIC
 from sphgraph.nodes.types import BOUNDARY, PARTICLES, TIME_STEP, Boundary, Particles, TimeStep
 
@@ -80,6 +81,7 @@ class KeyframeRecorder(Node):
             self.guide_clock = FrameClock(self.params.guide_rate)
         self.grid = None
         self.guided = 0
+        self._spheres = None     # (centres, radii, their versions, the sphere list) last drawn
 
     def next_event(self, t):
         return self.clock.next_event(t) if self.clock else float("inf")
@@ -108,9 +110,22 @@ class KeyframeRecorder(Node):
         if self.guide is not None and points.k and self.guide_clock.due(t):
             self._record_guide(particles, points, boundary)
         if self.sphere_clock.due(t):
-            self.spheres.write(t, scene_update_spheres(t, "match_points", points.x,
-                                                       2.0 * points.radius))
+            self.spheres.write(t, scene_update_of_spheres(t, "match_points",
+                                                          self._sphere_list(points)))
         return {"points": out}
+
+    def _sphere_list(self, points: MatchPoints) -> list:
+        """The /match_points spheres of ``points``, built again only when their centres or
+        radii are other tensors or were written since (advected points move every step; fixed
+        ones are drawn from the same list every frame)."""
+        x, r = points.x, points.radius
+        if x.is_inference() or r.is_inference():        # no version counter to tell by
+            return sphere_primitives(x, 2.0 * r)
+        key = (x._version, r._version)
+        kept = self._spheres
+        if kept is None or kept[0] is not x or kept[1] is not r or kept[2] != key:
+            kept = self._spheres = (x, r, key, sphere_primitives(x, 2.0 * r))
+        return kept[3]
 
     def _record_guide(self, p: Particles, points: MatchPoints, boundary: Boundary | None) -> None:
         params = self.params
