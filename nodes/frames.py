@@ -3,13 +3,29 @@ from __future__ import annotations
 
 import math
 
+from pydantic import Field
+
+from sphgraph.graph import NodeParams
+
+
+class LandingParams(NodeParams):
+    """The ``land`` switch of a node that samples at a rate (the probes, the keyframe
+    recorder): whether the run takes extra steps to sample at exactly k / rate."""
+
+    land: bool = Field(True, description="land a step on every sample time (false: sample at "
+                       "the first step at or after each time, with that step's time: the run "
+                       "takes no extra steps for this node; what a preview wants)")
+
 
 class FrameClock:
     """Frames at t_k = k / rate. ``due(t)`` is true once per frame when the state's time is
-    that frame's time; ``next_event(t)`` is the next frame time after t."""
+    that frame's time; ``next_event(t)`` is the next frame time after t. With ``land`` false
+    the clock asks for no landing (``next_event`` is infinite) and ``due(t)`` is true at the
+    first time at or after each frame time (a step that passes several takes one frame)."""
 
-    def __init__(self, rate: float):
+    def __init__(self, rate: float, land: bool = True):
         self.rate = rate
+        self.land = land
         self.next_index = 0
 
     def time_of(self, k: int) -> float:
@@ -27,6 +43,8 @@ class FrameClock:
         return True
 
     def next_event(self, t: float) -> float:
+        if not self.land:
+            return math.inf
         k = max(self.next_index, math.floor(t * self.rate + 1e-6) + 1)
         return self.time_of(k)
 

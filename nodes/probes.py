@@ -37,8 +37,8 @@ from typing import ClassVar
 import torch
 from pydantic import Field, field_validator, model_validator
 
-from sphgraph.graph import Node, NodeParams, Port
-from sphgraph.nodes.frames import FrameClock, FramedSink
+from sphgraph.graph import Node, Port
+from sphgraph.nodes.frames import FrameClock, FramedSink, LandingParams
 from sphgraph.nodes.kernels import poly6
 from sphgraph.nodes.schemas import scalar_series_schema
 from sphgraph.nodes.search import radius_pairs
@@ -56,7 +56,7 @@ def surge_front(p: Particles, wall_x: float, floor_y: float, contact: float) -> 
     return float(p.x[on_floor, 0].max()) - wall_x + 0.5 * p.spacing
 
 
-class DamFrontParams(NodeParams):
+class DamFrontParams(LandingParams):
     column_width: float = Field(0.1, gt=0, description="initial column width a [m]")
     wall_x: float = Field(0.0, description="x of the wall the column stands against [m]")
     floor_y: float = Field(0.0, description="y of the tank floor [m]")
@@ -68,8 +68,9 @@ class DamFrontParams(NodeParams):
 
 class SeriesProbe(FramedSink, Node):
     """A sink that samples the particles ``rate`` times per simulated second (landing on the
-    sample times) and logs each sample as one row: on ``topic`` (a flat JSON schema) and in the
-    run's ``table`` (CSV). Subclasses give the columns (``fields``) and the row (``sample``)."""
+    sample times unless ``land`` is false) and logs each sample as one row: on ``topic`` (a
+    flat JSON schema) and in the run's ``table`` (CSV). Subclasses give the columns
+    (``fields``) and the row (``sample``)."""
 
     inputs = {"particles": Port(PARTICLES)}
     outputs = {}
@@ -88,7 +89,7 @@ class SeriesProbe(FramedSink, Node):
         self.series.append(row)
 
     def setup(self, ctx):
-        self.clock = FrameClock(self.params.rate)
+        self.clock = FrameClock(self.params.rate, self.params.land)
         fields = self.fields()
         self.columns = list(fields)
         self.channel = ctx.output.channel(self.topic, self.schema_name,
@@ -179,7 +180,7 @@ def water_height(p: Particles, x: float, z: float, floor_y: float, top_y: float,
     return float(y[k]) + f * dy - floor_y
 
 
-class WaterHeightParams(NodeParams):
+class WaterHeightParams(LandingParams):
     gauges: list[tuple[float, float]] = Field(default_factory=lambda: [(0.0, 0.0)],
                                               min_length=1, max_length=64,
                                               description="gauge positions (x, z) [m]")
@@ -257,7 +258,7 @@ def sensor_pressure(p: Particles, pressure: torch.Tensor, points: torch.Tensor,
     return value, occupancy
 
 
-class PressureProbeParams(NodeParams):
+class PressureProbeParams(LandingParams):
     points: list[tuple[float, float, float]] = Field(
         default_factory=lambda: [(0.0, 0.0, 0.0)], min_length=1, max_length=256,
         description="sensor positions (x, y, z) [m]")

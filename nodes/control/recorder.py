@@ -19,7 +19,7 @@ from __future__ import annotations
 import torch
 from pydantic import Field
 
-from sphgraph.graph import Node, NodeParams, Port
+from sphgraph.graph import Node, Port
 from sphgraph.nodes.control.guide_grid import grid_threads
 from sphgraph.nodes.control.guide_region import region_grid
 from sphgraph.nodes.control.guide_track import (ATTACHMENT_MEDIA_TYPE, GUIDE_SCHEMA,
@@ -29,14 +29,14 @@ from sphgraph.nodes.control.keyframes import KEYFRAME_SCHEMA, KEYFRAME_SCHEMA_NA
 from sphgraph.nodes.control.points import MATCH_POINTS, MatchPoints
 from sphgraph.nodes.control.sampling import C1_DEFAULT, C2_DEFAULT, sample_points
 from sphgraph.nodes.errors import NodeError
-from sphgraph.nodes.frames import FrameClock
+from sphgraph.nodes.frames import FrameClock, LandingParams
 from sphgraph.nodes.schemas import SCENEUPDATE_SCHEMA, scene_update_of_spheres, \
     sphere_primitives
 from sphgraph.nodes.topics import GUIDE_TOPIC, KEYFRAME_TOPIC, MATCH_POINTS_TOPIC
 from sphgraph.nodes.types import BOUNDARY, PARTICLES, TIME_STEP, Boundary, Particles, TimeStep
 
 
-class RecorderParams(NodeParams):
+class RecorderParams(LandingParams):
     rate: float = Field(0.0, ge=0, le=100_000, description="keyframes per simulated second; "
                         "0 = one per LR step (the thesis). A rate makes the HR run land on "
                         "fewer times: see docs/control.md")
@@ -71,14 +71,15 @@ class KeyframeRecorder(Node):
         self.keyframes = ctx.output.channel(KEYFRAME_TOPIC, KEYFRAME_SCHEMA_NAME, KEYFRAME_SCHEMA)
         self.spheres = ctx.output.channel(MATCH_POINTS_TOPIC, "foxglove.SceneUpdate",
                                           SCENEUPDATE_SCHEMA)
-        self.clock = FrameClock(self.params.rate) if self.params.rate > 0 else None
-        self.sphere_clock = FrameClock(self.params.fps)
+        self.clock = FrameClock(self.params.rate, self.params.land) if self.params.rate > 0 \
+            else None
+        self.sphere_clock = FrameClock(self.params.fps, land=False)     # at the steps it meets
         self.recorded = 0
         self.guide = None
         if self.params.guide:
             self.output = ctx.output
             self.guide = ctx.output.channel(GUIDE_TOPIC, GUIDE_SCHEMA_NAME, GUIDE_SCHEMA)
-            self.guide_clock = FrameClock(self.params.guide_rate)
+            self.guide_clock = FrameClock(self.params.guide_rate, land=False)
         self.grid = None
         self.guided = 0
         self._spheres = None     # (centres, radii, their versions, the sphere list) last drawn
