@@ -41,7 +41,7 @@ from sphgraph.graph import Node, Port
 from sphgraph.nodes.frames import FrameClock, FramedSink, LandingParams
 from sphgraph.nodes.kernels import poly6
 from sphgraph.nodes.schemas import scalar_series_schema
-from sphgraph.nodes.search import radius_pairs
+from sphgraph.nodes.search import auto_backend, radius_pairs
 from sphgraph.nodes.topics import FRONT_TOPIC, GAUGES_TOPIC, PRESSURE_PROBE_TOPIC
 from sphgraph.nodes.types import PARTICLES, SCALAR_FIELD, Particles
 
@@ -234,6 +234,24 @@ class WaterHeight(SeriesProbe):
 BRUTE_PAIRS = 1 << 22   # sensors x particles up to which the sensors' search is brute force
 
 
+def sensor_pairs(points: torch.Tensor, x: torch.Tensor,
+                 radius: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """The (sensor k, particle j) pairs with |points_k - x_j| < radius (the search's float test
+    in the particles' dtype), sorted by k, then j. On the CPU with the native search, the
+    particles are searched against the few sensors (one pass rejects every particle out of
+    their reach: 0.1 against the brute force's 0.5 ms for four sensors and the obstacle
+    preview's 7 128 particles, 2-core VM) and the pairs sorted by sensor, stably: each
+    sensor's particles stay in increasing order. Elsewhere every distance at once, or the
+    cell list beyond BRUTE_PAIRS (which would bin all particles first: 1.5-1.8 ms a sample)."""
+    q = points.to(x.dtype)
+    if auto_backend(x.device)[0] == "native":
+        j, k = radius_pairs(x, q, radius, backend="native")
+        order = torch.sort(k, stable=True).indices
+        return k[order], j[order]
+    backend = "brute" if q.shape[0] * x.shape[0] <= BRUTE_PAIRS else "cell_list"
+    return radius_pairs(q, x, radius, backend=backend)
+
+
 def sensor_pressure(p: Particles, pressure: torch.Tensor, points: torch.Tensor,
                     min_occupancy: float) -> tuple[torch.Tensor, torch.Tensor]:
     """(pressure, occupancy) at ``points`` (K, 3): the Shepard-normalised SPH interpolation of
@@ -243,11 +261,7 @@ def sensor_pressure(p: Particles, pressure: torch.Tensor, points: torch.Tensor,
     if p.n == 0:
         return torch.zeros(k, dtype=torch.float64), torch.zeros(k, dtype=torch.float64)
     x = p.x.detach().to(points.device)
-    # a few sensors against the particles: every distance at once (the same pairs in the
-    # same order as the cell list, which would first bin all particles: 1.5-1.8 ms a sample
-    # for the obstacle preview's 7 128 against 0.1 ms); the cell list beyond BRUTE_PAIRS
-    backend = "brute" if k * x.shape[0] <= BRUTE_PAIRS else "cell_list"
-    i, j = radius_pairs(points.to(x.dtype), x, p.support, backend=backend)
+    i, j = sensor_pairs(points, x, p.support)
     r2 = ((points[i].double() - x[j].double()) ** 2).sum(1)
     w = poly6(r2, p.support) * (p.mass / p.rest_density)
     occupancy = torch.zeros(k, dtype=torch.float64).index_add_(0, i, w)

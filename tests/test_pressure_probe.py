@@ -102,16 +102,39 @@ def test_sensor_parameters_are_checked():
         PressureProbe.Params(points=[(0, 0, 0), (1, 1, 1)], names=["a", "a"])
 
 
-def test_the_sensors_brute_force_search_reads_what_the_cell_list_reads(monkeypatch):
-    """A few sensors search the particles by brute force (every distance at once); beyond
-    BRUTE_PAIRS sensor-particle pairs by the cell list: the same pairs in the same order, so
-    the same values bit for bit, on and off the lattice, wet and dry."""
+def test_the_sensors_search_reads_the_same_by_every_backend(monkeypatch):
+    """On the CPU the particles are searched against the sensors by the native search and the
+    pairs sorted by sensor; elsewhere the sensors search the particles by brute force (every
+    distance at once), beyond BRUTE_PAIRS sensor-particle pairs by the cell list: the same
+    pairs in the same order each way, so the same values bit for bit, on and off the lattice,
+    wet and dry."""
     import sphgraph.nodes.probes as probes
+    assert probes.auto_backend(torch.device("cpu"))[0] == "native"
     g = torch.Generator().manual_seed(5)
     points = (torch.rand(40, 3, generator=g, dtype=torch.float64) * 0.3 - 0.05).tolist()
     field = torch.randn(P.n, generator=g) * 1e3
+    native = read(field, points)
+    monkeypatch.setattr(probes, "auto_backend", lambda device: ("cell_list", ""))
     brute = read(field, points)
     monkeypatch.setattr(probes, "BRUTE_PAIRS", 0)
     cells = read(field, points)
-    assert torch.equal(brute[0], cells[0]) and torch.equal(brute[1], cells[1])
+    for other in (brute, cells):
+        assert torch.equal(native[0], other[0]) and torch.equal(native[1], other[1])
     assert bool((brute[1] == 0).any()) and bool((brute[1] > 0.5).any())   # dry and wet ones
+
+
+def test_the_sensor_pairs_are_the_brute_force_pairs_in_its_order():
+    """sensor_pairs (native: particles against sensors, then sorted by sensor) against the
+    brute force's (sensor, particle) pairs, on a jittered lattice with sensors on lattice
+    points, between them, at exactly the radius from one and far from all."""
+    from sphgraph.nodes.probes import sensor_pairs
+    from sphgraph.nodes.search import radius_pairs
+    g = torch.Generator().manual_seed(11)
+    x = (P.x + 1e-3 * torch.randn(P.x.shape, generator=g)).float()
+    h = P.support
+    pts = torch.cat([x[:3].double(), (x[5:9].double() + 0.5 * P.spacing),
+                     x[:1].double() + torch.tensor([[float(h), 0.0, 0.0]], dtype=torch.float64),
+                     torch.tensor([[5.0, 5.0, 5.0]], dtype=torch.float64)])
+    k, j = sensor_pairs(pts, x, h)
+    bk, bj = radius_pairs(pts.float(), x, h, backend="brute")
+    assert k.numel() > 100 and torch.equal(k, bk) and torch.equal(j, bj)
