@@ -52,7 +52,7 @@ class FrameClock:
 class FramedSink:
     """Mixed into a sink node that writes at a frame rate: its ``setup`` sets ``self.clock``
     (a :class:`FrameClock`), its ``run`` writes when ``self.clock.due(t)``, and the scheduler
-    lands a step on every frame time (``next_event``)."""
+    lands a step on every frame time (``next_event``) unless the clock's ``land`` is false."""
 
     clock: FrameClock
 

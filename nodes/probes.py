@@ -239,10 +239,11 @@ def sensor_pairs(points: torch.Tensor, x: torch.Tensor,
     """The (sensor k, particle j) pairs with |points_k - x_j| < radius (the search's float test
     in the particles' dtype), sorted by k, then j. On the CPU with the native search, the
     particles are searched against the few sensors (one pass rejects every particle out of
-    their reach: 0.1 against the brute force's 0.5 ms for four sensors and the obstacle
-    preview's 7 128 particles, 2-core VM) and the pairs sorted by sensor, stably: each
-    sensor's particles stay in increasing order. Elsewhere every distance at once, or the
-    cell list beyond BRUTE_PAIRS (which would bin all particles first: 1.5-1.8 ms a sample)."""
+    their reach) and the pairs sorted by sensor, stably: each sensor's particles stay in
+    increasing order, the brute force's order (a sample of four sensors on the obstacle
+    preview's 7 128 particles 0.51 -> 0.21 ms, 2-core VM). Elsewhere every distance at once,
+    or the cell list beyond BRUTE_PAIRS (which bins all particles first: 1.5-1.8 ms a
+    sample, an earlier session's VM)."""
     q = points.to(x.dtype)
     if auto_backend(x.device)[0] == "native":
         j, k = radius_pairs(x, q, radius, backend="native")
@@ -314,8 +315,15 @@ class PressureProbe(SeriesProbe):
     def fields(self):
         return {"time": "number", **{k: "number" for k in self.params.labels()}}
 
+    def setup(self, ctx):
+        super().setup(ctx)
+        self._points = None         # the sensors as a tensor, made at the first sample
+
     def sample(self, particles: Particles, pressure=None, **_) -> dict:
-        points = torch.tensor(self.params.points, dtype=torch.float64, device=particles.device)
+        points = self._points
+        if points is None or points.device != particles.device:
+            points = self._points = torch.tensor(self.params.points, dtype=torch.float64,
+                                                 device=particles.device)
         values, _ = sensor_pressure(particles, pressure, points, self.params.min_occupancy)
         return {"time": particles.time,
                 **dict(zip(self.params.labels(), (float(v) for v in values.cpu())))}

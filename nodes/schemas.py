@@ -611,8 +611,8 @@ def sphere_primitives(
 ) -> list[dict[str, Any]]:
     """``foxglove.SpherePrimitive`` s at ``centers`` ((N, 3) array-like, numpy or torch) with
     ``diameter`` (scalar or (N,)) and RGBA ``color``: the list of :func:`scene_update_spheres`,
-    for a caller that keeps it while its spheres stay put (building it is most of a frame's
-    cost: 1.7 ms for 630 spheres, 2-core VM)."""
+    for a caller that keeps it while its spheres stay put (building it is half a frame's
+    cost: 0.48 ms for 630 spheres, their JSON encoding 0.43 ms, 2-core VM)."""
     if hasattr(centers, "detach"):
         centers = centers.detach().cpu().numpy()
     c = np.asarray(centers, dtype=np.float64).reshape(-1, 3)

@@ -557,6 +557,7 @@ def test_advect_without_state_is_a_clear_error(tmp_path):
 
 
 PREVIEW_OWN = {"max_dt"}   # a preview may take its own steps (the obstacle's: its CFL limit)
+PREVIEW_OWN_PROBES = {"land"}   # and sample its probes at them (the obstacle's: no landing)
 
 
 def effective_params(node: dict) -> dict:
@@ -581,6 +582,8 @@ def test_control_graphs_add_only_control_to_their_plain_twin(scene, kind):
             mine["level"] = theirs["level"]
         if kind == "preview" and n["type"].startswith("solver."):
             mine.update({k: theirs[k] for k in PREVIEW_OWN})
+        if kind == "preview" and n["type"].startswith("probe."):
+            mine.update({k: theirs[k] for k in PREVIEW_OWN_PROBES})
         assert mine == theirs, f"{scene}_{kind}: node {n['id']}"
     assert all(e in g["edges"] for e in base["edges"])
     # the plain graphs pay nothing for control: no control node at all

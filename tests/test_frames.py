@@ -17,15 +17,17 @@ from tests.helpers import resolved
 
 
 def first_at_or_after(times, rate):
-    """The sample times a non-landing clock takes from the step times ``times``, worked out
-    directly: for each k, the first time >= k / rate; each step time once."""
-    out = []
+    """The sample times a non-landing clock takes from the step times ``times``, from the rule
+    itself: for every k / rate up to the last time, the first time at or after it (within
+    1e-12); each time once."""
+    taken = []
     k = 0
-    for t in times:
-        if t + 1e-12 >= k / rate:
-            out.append(t)
-            k = math.floor(t * rate + 1e-6) + 1
-    return out
+    while k / rate <= times[-1] + 1e-12:
+        t = min(t for t in times if t >= k / rate - 1e-12)
+        if t not in taken:
+            taken.append(t)
+        k += 1
+    return taken
 
 
 def test_a_landing_clock_asks_for_every_frame_time_and_is_due_there():

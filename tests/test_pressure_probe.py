@@ -125,16 +125,28 @@ def test_the_sensors_search_reads_the_same_by_every_backend(monkeypatch):
 
 def test_the_sensor_pairs_are_the_brute_force_pairs_in_its_order():
     """sensor_pairs (native: particles against sensors, then sorted by sensor) against the
-    brute force's (sensor, particle) pairs, on a jittered lattice with sensors on lattice
-    points, between them, at exactly the radius from one and far from all."""
+    brute force's (sensor, particle) pairs: on a jittered lattice with sensors on particles,
+    between them and far from all; and on a grid of 1/64 m (every coordinate and distance
+    exact in float32) with sensors at exactly the radius from particles (a tie: not a pair)
+    and just inside it."""
     from sphgraph.nodes.probes import sensor_pairs
     from sphgraph.nodes.search import radius_pairs
     g = torch.Generator().manual_seed(11)
     x = (P.x + 1e-3 * torch.randn(P.x.shape, generator=g)).float()
     h = P.support
     pts = torch.cat([x[:3].double(), (x[5:9].double() + 0.5 * P.spacing),
-                     x[:1].double() + torch.tensor([[float(h), 0.0, 0.0]], dtype=torch.float64),
                      torch.tensor([[5.0, 5.0, 5.0]], dtype=torch.float64)])
     k, j = sensor_pairs(pts, x, h)
     bk, bj = radius_pairs(pts.float(), x, h, backend="brute")
     assert k.numel() > 100 and torch.equal(k, bk) and torch.equal(j, bj)
+    ax = torch.arange(12, dtype=torch.float32) / 64
+    grid = torch.stack(torch.meshgrid(ax, ax, ax, indexing="ij"), -1).reshape(-1, 3)
+    h = 3 / 64
+    pts = torch.tensor([[3 / 64, 3 / 64, 3 / 64], [6 / 64 + 3 / 64, 5 / 64, 5 / 64],
+                        [2.5 / 64, 7 / 64, 4 / 64]], dtype=torch.float64)
+    k, j = sensor_pairs(pts, grid, h)
+    bk, bj = radius_pairs(pts.float(), grid, h, backend="brute")
+    assert torch.equal(k, bk) and torch.equal(j, bj)
+    d2 = ((grid[j].double() - pts[k]) ** 2).sum(1)
+    ties = ((grid.double()[None] - pts[:, None]) ** 2).sum(-1) == h * h
+    assert bool(ties.any()) and bool((d2 < h * h).all())          # ties exist, none is a pair

@@ -40,6 +40,9 @@ class RecorderParams(LandingParams):
     rate: float = Field(0.0, ge=0, le=100_000, description="keyframes per simulated second; "
                         "0 = one per LR step (the thesis). A rate makes the HR run land on "
                         "fewer times: see docs/control.md")
+    land: bool = Field(True, description="land a step on every keyframe time of 'rate' (false: "
+                       "a keyframe at the first step at or after each, with that step's time; "
+                       "the HR runs land on the recorded times). Nothing to land on at rate 0")
     fps: float = Field(30.0, gt=0, le=10_000, description="/match_points frames per second")
     c1: float = Field(C1_DEFAULT, ge=0, description="sparse if max G < c1 (eq 13)")
     c2: float = Field(C2_DEFAULT, gt=0, le=1, description="sparse if max G / sum G > c2 (eq 13)")
