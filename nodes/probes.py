@@ -315,15 +315,8 @@ class PressureProbe(SeriesProbe):
     def fields(self):
         return {"time": "number", **{k: "number" for k in self.params.labels()}}
 
-    def setup(self, ctx):
-        super().setup(ctx)
-        self._points = None         # the sensors as a tensor, made at the first sample
-
     def sample(self, particles: Particles, pressure=None, **_) -> dict:
-        points = self._points
-        if points is None or points.device != particles.device:
-            points = self._points = torch.tensor(self.params.points, dtype=torch.float64,
-                                                 device=particles.device)
+        points = torch.tensor(self.params.points, dtype=torch.float64, device=particles.device)
         values, _ = sensor_pressure(particles, pressure, points, self.params.min_occupancy)
         return {"time": particles.time,
                 **dict(zip(self.params.labels(), (float(v) for v in values.cpu())))}

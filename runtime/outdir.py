@@ -224,26 +224,25 @@ def interrupts_deferred():
         yield
         return
     try:
-        previous = [(s, _handlers.getsignal(s)) for s in _DEFERRED]
+        previous = {s: _handlers.getsignal(s) for s in _DEFERRED}
     except (ValueError, OSError):  # pragma: no cover - no signal support
         yield
         return
-    held = [(s, h) for s, h in previous if h is not None]  # None: installed from C
+    held = {s: h for s, h in previous.items() if h is not None}  # None: installed from C
     pending: list[int] = []
 
     def hold(signum, frame):
         pending.append(signum)
 
-    for s, _ in held:
+    for s in held:
         _handlers.signal(s, hold)
     try:
         yield
     finally:
-        for s, h in held:
+        for s, h in held.items():
             _handlers.signal(s, h)
-        handlers = dict(held)
         for s in dict.fromkeys(pending):
-            handler = handlers[s]
+            handler = held[s]
             if handler == signal.SIG_DFL:
                 os.kill(os.getpid(), s)
             elif callable(handler):

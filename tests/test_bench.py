@@ -118,10 +118,6 @@ def _bench_script(name: str):
     return module
 
 
-def _control_bench():
-    return _bench_script("control")
-
-
 @pytest.mark.parametrize("walls, met", [
     ({"hr": [5.0, 5.4, 5.2], "hr_guided": [5.3, 5.9, 5.6]}, True),     # fastest +6 %
     ({"hr": [5.0, 5.4, 5.2], "hr_guided": [5.6, 5.7, 5.8]}, False),    # fastest +12 %
@@ -130,7 +126,7 @@ def test_the_obstacle_bar_reads_the_fastest_runs_and_shows_the_spread(walls, met
     """The cost half of the obstacle's bar is the fastest guided run against the fastest
     uncontrolled one; the line also gives the medians' overhead and the pairs' range, worked
     out here by hand."""
-    bench = _control_bench()
+    bench = _bench_script("control")
     times = {k: [{"wall_s": w, "cpu_s": 2 * w} for w in v] for k, v in walls.items()}
     fastest = min(walls["hr_guided"]) / min(walls["hr"]) - 1
     pairs = [g / h - 1 for h, g in zip(walls["hr"], walls["hr_guided"])]
@@ -153,7 +149,7 @@ def test_pooled_rounds_give_the_median_pair_and_an_interval_around_it(tmp_path):
     """--pool: every round's pairs in one median (worked out by hand here), a bootstrap
     interval that holds it and repeats run to run (a fixed seed), the rounds that met the
     bar's own measure counted; a round without interleaved timing is a clear error."""
-    bench = _control_bench()
+    bench = _bench_script("control")
     rounds = [{"hr": [5.0, 5.2], "hr_guided": [5.3, 5.9]},       # fastest +6 %: met
               {"hr": [4.0, 4.4], "hr_guided": [4.5, 4.6]}]       # fastest +12.5 %: not met
     paths = []

@@ -269,13 +269,17 @@ class GuideGrid:
         return None if tuple(size) == tuple(self.shape) else (tuple(start), tuple(size))
 
     # -- grid -> particles --------------------------------------------------------------------
+    def _corner(self, start: Cells) -> list[float]:
+        """The lower corner [m] of the block of cells from ``start``."""
+        return [a + i * self.cell for a, i in zip(self.lo, start)]
+
     def sample(self, f: torch.Tensor, x: torch.Tensor, start: Cells = (0, 0, 0)) -> torch.Tensor:
         """Trilinear values (N, C) of cell-centred fields f (C, n0, n1, n2) over the cells
         from ``start`` (the whole grid by default) at points x (N, 3); the fields fall to zero
         over the half cell beyond the outermost centres. On the CPU the native kernel
         (``native_guide.cpp``, float32 rounding apart), else :meth:`sample_torch`."""
         ext = native_kernels() if f.device.type == "cpu" else None
-        lo = [a + i * self.cell for a, i in zip(self.lo, start)]
+        lo = self._corner(start)
         if ext is None or f.dtype != torch.float32:
             return self.sample_torch(f, x, lo)
         return ext.sample(f.contiguous(), x.to(torch.float32).contiguous(), lo, float(self.cell))
@@ -288,7 +292,7 @@ class GuideGrid:
         values), else :meth:`sample` and tensor operations."""
         ext = native_kernels() if f.device.type == "cpu" else None
         if ext is not None and f.dtype == v.dtype == torch.float32:
-            lo = [a + i * self.cell for a, i in zip(self.lo, start)]
+            lo = self._corner(start)
             moved, count, square = ext.sample_apply(f.contiguous(),
                                                     x.to(torch.float32).contiguous(),
                                                     v.contiguous(), lo, float(self.cell))
