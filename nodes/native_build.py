@@ -101,14 +101,28 @@ def build_directory(name: str, source: Path) -> Path:
     the source and the headers it includes (:func:`source_files`), the flags and the torch and
     Python versions, so that two checkouts or versions never share (or rebuild) one build."""
     import torch
-    from torch.utils import cpp_extension
     first, *headers = source_files(Path(source))
     h = hashlib.sha256(first.read_bytes())
     for part in headers:
         h.update(part.name.encode() + b"\0" + part.read_bytes())
     h.update(repr((CFLAGS, LDFLAGS, torch.__version__, sys.version_info[:2])).encode())
-    root = os.environ.get("TORCH_EXTENSIONS_DIR") or cpp_extension.get_default_build_root()
+    root = os.environ.get("TORCH_EXTENSIONS_DIR") or default_build_root()
     return Path(root) / f"{name}_{h.hexdigest()[:16]}"
+
+
+def default_build_root() -> str:
+    """torch's default extensions root, ``cpp_extension.get_default_build_root()``, computed
+    as that function does without importing ``torch.utils.cpp_extension``: the import pulls
+    in setuptools, about 0.1 s, which a process that only loads finished builds would pay
+    inside its first run's step loop (the first native kernel loads its module). Falls back to
+    the import if torch's cache-dir helper is not where it was (tests/test_native_build.py
+    checks that the two agree)."""
+    try:
+        from torch._appdirs import user_cache_dir
+    except ImportError:
+        from torch.utils import cpp_extension
+        return cpp_extension.get_default_build_root()
+    return os.path.realpath(user_cache_dir(appname="torch_extensions"))
 
 
 def _import(name: str, path: Path):

@@ -453,6 +453,31 @@ def test_a_killed_builders_lock_never_stops_the_next_process():
             lock.unlink(missing_ok=True)
 
 
+def test_loading_finished_builds_imports_no_build_machinery(tmp_path, monkeypatch):
+    """The default build root is torch's own (``cpp_extension.get_default_build_root``, also
+    under another cache home), found without importing ``torch.utils.cpp_extension``: that
+    import pulls in setuptools (about 0.1 s), which a process loading finished builds paid in
+    its first run's step loop."""
+    import subprocess
+    import sys
+    from torch.utils import cpp_extension
+    from sphgraph.nodes.native_build import default_build_root
+    assert default_build_root() == cpp_extension.get_default_build_root()
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
+    assert default_build_root() == cpp_extension.get_default_build_root()
+    assert default_build_root().startswith(str(tmp_path / "cache"))
+    monkeypatch.undo()
+    code = ("import sys\n"
+            "from sphgraph.nodes.native_build import NEIGHBOUR_SEARCH as a, PAIR_KERNELS as b\n"
+            "for e in (a, b):\n    e.load()\n    assert e.module is not None, e.error\n"
+            "print(sorted(m for m in sys.modules if m.startswith(('setuptools', "
+            "'torch.utils.cpp_extension'))))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "[]", out.stdout
+
+
 def test_a_builds_folder_is_named_for_its_source_and_the_headers_it_includes(tmp_path,
                                                                             monkeypatch):
     """An extension whose source includes headers of the package (the guide's kernels) is
