@@ -178,12 +178,15 @@ at::Tensor empty_int64(int64_t n) {
   return at::empty({n}, opts);
 }
 
-// Run body(b) for every block b in parallel (dynamic schedule); rethrow the first exception.
+// Run body(b) for every block b in parallel, one block at a time to whichever thread is free
+// (a preview's search has 6-30 blocks of unequal cost: handed out four at a time, one thread
+// took up to two thirds of them; one at a time made the obstacle preview's self search 11 %
+// and its wall search 14 % faster, docs/benchmarks.md); rethrow the first exception.
 template <typename F>
 void parallel_blocks(int64_t nblocks, const F& body) {
   std::exception_ptr error;
   bool failed = false;
-#pragma omp parallel for schedule(dynamic, 4)
+#pragma omp parallel for schedule(dynamic, 1)
   for (int64_t b = 0; b < nblocks; ++b) {
     if (failed) continue;
     try {
