@@ -1,0 +1,220 @@
+"""``sphgraph bench realtime``: the previews against the clock. Each graph runs to its
+simulated end time as a user starts it, ``sphgraph run GRAPH --until T --json --quiet`` in a
+fresh process writing its log, for several rounds; the figure is the run's own wall time
+(what ``--json`` reports: set-up of the nodes and the step loop, not Python's imports) against
+the simulated time.
+
+    sphgraph bench realtime                                  # both previews, 5 rounds
+    sphgraph bench realtime --graphs splash_preview:0.3 --rounds 10 --out realtime.json
+    sphgraph bench realtime --baseline-python ../old/.venv/bin/python    # old against new
+    sphgraph bench realtime --baseline-env OMP_NUM_THREADS=1             # 1 thread against 2
+
+A graph is a shipped graph's name (``graphs/NAME.json``) or a file, with ``:SECONDS`` for its
+end time (default: the graph's own). The defaults are the issue's bars: the splash preview
+over 0.3 s and the obstacle preview over 0.6 s, each at least as fast as real time
+(``realtime`` = simulated / wall seconds, at least 1).
+
+With a baseline (another interpreter with its own sphgraph installed, which runs its own
+shipped graph of the same name, and/or environment variables set for it) the two alternate,
+baseline first, round by round, and each round's ratio is this code's wall time over the
+baseline's: on a shared machine whose speed drifts within minutes, only figures taken side
+by side compare (docs/benchmarks.md). A benchmark command, never a timed test.
+"""
+from __future__ import annotations
+
+import json
+import os
+import statistics
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+from sphgraph.graph.errors import did_you_mean
+from sphgraph.runtime.bench.common import GRAPHS, machine, positive, write_json
+from sphgraph.runtime.errors import CommandError
+
+DEFAULT_GRAPHS = "splash_preview:0.3,dam_break_obstacle_preview:0.6"
+RUN_TIMEOUT_S = 3600
+
+
+def parse_graph(item: str) -> tuple[str, float | None]:
+    """``NAME[:SECONDS]`` -> (NAME, SECONDS or None); a bad end time is a CommandError."""
+    name, sep, until = item.rpartition(":")
+    if not sep or not name or "/" in until or until.endswith(".json"):
+        return item, None
+    try:
+        value = float(until)
+    except ValueError:
+        raise CommandError(f"--graphs: {item!r}: the end time after ':' must be a number of "
+                           "seconds") from None
+    positive(value, f"--graphs {item!r}: the end time")
+    return name, value
+
+
+def graph_path(name: str, graphs_dir: Path) -> Path:
+    """A file as given, else the shipped graph ``graphs_dir/NAME.json``; a CommandError with
+    the closest shipped names when neither exists."""
+    given = Path(name)
+    if given.suffix == ".json" and given.is_file():
+        return given
+    shipped = graphs_dir / f"{given.stem if given.suffix == '.json' else name}.json"
+    if shipped.is_file():
+        return shipped
+    names = sorted(p.stem for p in graphs_dir.glob("*.json"))
+    hint = did_you_mean(name, names)
+    raise CommandError(f"--graphs: no graph file {name!r} and no shipped graph of that name"
+                       f" in {graphs_dir}{hint}")
+
+
+def parse_env(items: list[str]) -> dict[str, str]:
+    env = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep or not key:
+            raise CommandError(f"--baseline-env: {item!r} is not KEY=VALUE")
+        env[key] = value
+    return env
+
+
+def shipped_graphs(python: str) -> Path:
+    """The graphs folder of the sphgraph that ``python`` imports."""
+    code = "import sphgraph.graphs as g; print(g.DIR)"
+    try:
+        out = subprocess.run([python, "-c", code], capture_output=True, text=True, timeout=120)
+    except OSError as e:
+        raise CommandError(f"--baseline-python {python}: cannot run it ({e.strerror})") from None
+    if out.returncode != 0:
+        tail = (out.stderr.strip().splitlines() or ["no output"])[-1]
+        raise CommandError(f"--baseline-python {python}: cannot import sphgraph ({tail})")
+    return Path(out.stdout.strip())
+
+
+def run_once(python: str, graph: Path, until: float | None, env: dict[str, str],
+             device: str | None = None) -> dict:
+    """One ``sphgraph run --json`` in a fresh process, its log in a temporary folder: the
+    run's report (steps, time, wall_s, particles, threads)."""
+    with tempfile.TemporaryDirectory(prefix="sphgraph-realtime-") as out:
+        cmd = [python, "-m", "sphgraph.runtime.cli", "run", str(graph), "--json", "--quiet",
+               "--out", out]
+        if until is not None:
+            cmd += ["--until", repr(until)]
+        if device is not None:
+            cmd += ["--device", device]
+        proc = subprocess.run(cmd, capture_output=True, text=True, timeout=RUN_TIMEOUT_S,
+                              env={**os.environ, **env})
+    if proc.returncode != 0:
+        tail = (proc.stderr.strip().splitlines() or ["no output"])[-1]
+        raise CommandError(f"{graph}: the run failed (exit {proc.returncode}): {tail}")
+    lines = [ln for ln in proc.stdout.splitlines() if ln.startswith("{")]
+    if not lines:
+        raise CommandError(f"{graph}: the run printed no JSON report")
+    return json.loads(lines[-1])
+
+
+def summary(rows: list[dict]) -> dict:
+    """Wall times (min, median, max), the real-time factor at the median, and how many rounds
+    ran at least as fast as real time."""
+    walls = [r["wall_s"] for r in rows]
+    sim = rows[0]["time"]
+    median = statistics.median(walls)
+    return {"rounds": len(rows), "steps": rows[0]["steps"], "particles": rows[0]["particles"],
+            "sim_s": sim, "wall_s_min": min(walls), "wall_s_median": median,
+            "wall_s_max": max(walls), "realtime_median": sim / median if median > 0 else None,
+            "rounds_realtime": sum(1 for w in walls if w <= sim)}
+
+
+def realtime(graphs: list[tuple[str, float | None]], rounds: int = 5,
+             baseline_python: str | None = None, baseline_env: dict[str, str] | None = None,
+             threads: int | None = None, device: str | None = None, log=print) -> dict:
+    """Every graph for ``rounds`` rounds, alternating with the baseline when one is given
+    (module docstring); the rows, a summary per graph and arm, the machine."""
+    positive(rounds, "--rounds", integer=True)
+    env = {} if threads is None else {"OMP_NUM_THREADS": str(threads)}
+    arms = [("this", sys.executable, GRAPHS, env)]
+    if baseline_python or baseline_env:
+        python = baseline_python or sys.executable
+        folder = shipped_graphs(python) if baseline_python else GRAPHS
+        arms.insert(0, ("baseline", python, folder, {**env, **(baseline_env or {})}))
+    plan = [(name, until, {arm: graph_path(name, folder) for arm, _, folder, _ in arms})
+            for name, until in graphs]
+    rows = []
+    for k in range(int(rounds)):
+        for name, until, paths in plan:
+            for arm, python, _, arm_env in arms:
+                report = run_once(python, paths[arm], until, arm_env, device)
+                row = {"graph": name, "arm": arm, "round": k, "steps": report["steps"],
+                       "time": report["time"], "wall_s": report["wall_s"],
+                       "particles": report.get("particles"), "threads": report.get("threads")}
+                rows.append(row)
+                log(f"  round {k} {name:<28} {arm:<8} {row['steps']:>5} steps to "
+                    f"{row['time']:g} s in {row['wall_s']:.3f} s "
+                    f"({row['time'] / row['wall_s']:.2f}x real time)")
+    result = {"benchmark": "realtime", "machine": machine(device or "auto"),
+              "rounds": int(rounds),
+              "arms": {arm: {"python": python, "env": arm_env}
+                       for arm, python, _, arm_env in arms},
+              "rows": rows, "summary": {}}
+    for name, _, _ in plan:
+        entry = {arm: summary([r for r in rows if r["graph"] == name and r["arm"] == arm])
+                 for arm, *_ in arms}
+        if len(arms) == 2:
+            this = [r["wall_s"] for r in rows if r["graph"] == name and r["arm"] == "this"]
+            base = [r["wall_s"] for r in rows if r["graph"] == name and r["arm"] == "baseline"]
+            entry["ratio_median"] = statistics.median(t / b for t, b in zip(this, base))
+        result["summary"][name] = entry
+    return result
+
+
+def describe(name: str, entry: dict) -> str:
+    parts = []
+    for arm in ("baseline", "this"):
+        s = entry.get(arm)
+        if s:
+            parts.append(f"{arm} {s['wall_s_min']:.3f}-{s['wall_s_max']:.3f} s (median "
+                         f"{s['wall_s_median']:.3f}: {s['realtime_median']:.2f}x real time, "
+                         f"{s['rounds_realtime']}/{s['rounds']} rounds real time)")
+    ratio = entry.get("ratio_median")
+    tail = f"; this / baseline, median pair {ratio:.3f}" if ratio is not None else ""
+    s = entry["this"]
+    return f"{name}: {s['steps']} steps to {s['sim_s']:g} s; " + "; ".join(parts) + tail
+
+
+# the argparse declaration every bench module has (its own options): boilerplate by design
+def add_parser(sub) -> None:
+    p = sub.add_parser("realtime", help="the previews against the clock: wall time per "
+                       "simulated time over rounds of fresh runs, optionally against a baseline")
+    p.add_argument("--graphs", default=DEFAULT_GRAPHS,
+                   help=f"NAME[:SECONDS],... shipped graph names or files (default "
+                        f"{DEFAULT_GRAPHS})")
+    p.add_argument("--rounds", type=int, default=5, help="runs of each graph (default 5)")
+    p.add_argument("--baseline-python", help="another interpreter with its own sphgraph: its "
+                   "runs alternate with this one's")
+    p.add_argument("--baseline-env", action="append", default=[], metavar="KEY=VALUE",
+                   help="environment of the baseline's runs (repeatable; alone, the baseline "
+                        "is this code with it)")
+    p.add_argument("--threads", type=int, help="OMP_NUM_THREADS of every run (default: "
+                   "torch's choice)")
+    p.add_argument("--device", help="the runs' --device: auto, cpu or cuda (default: theirs, "
+                   "auto)")
+    p.add_argument("--out", help="also write the result to this JSON file")
+    p.add_argument("--json", action="store_true", help="one JSON line (default: a summary)")
+    p.set_defaults(func=cmd_realtime)
+
+
+def cmd_realtime(args) -> int:
+    from sphgraph.runtime.bench.common import json_line, parse_list
+    graphs = [parse_graph(g) for g in parse_list(args.graphs, str, "--graphs")]
+    if args.threads is not None:
+        positive(args.threads, "--threads", integer=True)
+    result = realtime(graphs, args.rounds, args.baseline_python, parse_env(args.baseline_env),
+                      args.threads, args.device,
+                      log=(lambda *a, **k: None) if args.json else print)
+    if args.out:
+        write_json(args.out, result)
+    if args.json:
+        print(json_line(result))
+    else:
+        for name, entry in result["summary"].items():
+            print(describe(name, entry))
+    return 0

@@ -1,0 +1,88 @@
+"""``sphgraph bench realtime``: fresh runs of the previews against the clock, optionally side by
+side with a baseline. What is checked is what the runs did (their steps, their simulated time,
+the arms' environments) against an in-process run of the same graph; no wall time is
+asserted (a benchmark, never a timed test)."""
+import json
+import sys
+
+import pytest
+
+from sphgraph.runtime.bench.common import GRAPHS
+from sphgraph.runtime.bench.realtime import graph_path, parse_env, parse_graph, realtime, \
+    shipped_graphs
+from sphgraph.runtime.cli import main as cli_main
+from sphgraph.runtime.errors import CommandError
+from sphgraph.runtime.session import run_graph
+
+
+def test_rounds_alternate_with_a_baseline_and_run_what_an_in_process_run_does(tmp_path):
+    until = 0.02
+    expected = run_graph(GRAPHS / "splash_preview.json", until=until, out=tmp_path / "ref",
+                         progress=False)
+    seen = []
+    result = realtime([("splash_preview", until)], rounds=2,
+                      baseline_env={"OMP_NUM_THREADS": "1"}, threads=2, log=seen.append)
+    rows = result["rows"]
+    # baseline first in every round, then this code
+    assert [(r["round"], r["arm"]) for r in rows] == [
+        (0, "baseline"), (0, "this"), (1, "baseline"), (1, "this")]
+    for r in rows:
+        assert r["steps"] == expected.steps and r["time"] == pytest.approx(until, abs=1e-9)
+        assert r["particles"] == expected.state["fluid"].n
+        assert r["threads"] == (1 if r["arm"] == "baseline" else 2)
+        assert r["wall_s"] > 0
+    assert len(seen) == 4 and all("splash_preview" in line for line in seen)
+    entry = result["summary"]["splash_preview"]
+    this = sorted(r["wall_s"] for r in rows if r["arm"] == "this")
+    base = [r["wall_s"] for r in rows if r["arm"] == "baseline"]
+    assert entry["this"]["wall_s_min"] == this[0] and entry["this"]["wall_s_max"] == this[-1]
+    assert entry["this"]["realtime_median"] == pytest.approx(until / (sum(this) / 2))
+    assert entry["this"]["rounds_realtime"] == sum(1 for w in this if w <= until)
+    pairs = [t / b for t, b in zip([r["wall_s"] for r in rows if r["arm"] == "this"], base)]
+    assert entry["ratio_median"] == pytest.approx(sum(pairs) / 2)
+    assert result["arms"]["baseline"]["env"] == {"OMP_NUM_THREADS": "1"}
+
+
+def test_the_cli_writes_the_result_and_a_baseline_interpreter_runs_its_own_graphs(tmp_path,
+                                                                                  capsys):
+    assert shipped_graphs(sys.executable) == GRAPHS
+    out = tmp_path / "realtime.json"
+    code = cli_main(["bench", "realtime", "--graphs", "hydrostatic:0.005", "--rounds", "1",
+                     "--baseline-python", sys.executable, "--out", str(out), "--json"])
+    assert code == 0
+    printed = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    written = json.loads(out.read_text())
+    assert printed == written
+    assert [r["arm"] for r in written["rows"]] == ["baseline", "this"]
+    assert written["rows"][0]["steps"] == written["rows"][1]["steps"] > 0
+    assert written["arms"]["baseline"]["python"] == sys.executable
+
+
+def test_graph_names_end_times_and_bad_options():
+    assert parse_graph("splash_preview:0.3") == ("splash_preview", 0.3)
+    assert parse_graph("splash_preview") == ("splash_preview", None)
+    assert parse_graph("runs/a.json") == ("runs/a.json", None)
+    assert graph_path("splash_preview", GRAPHS) == GRAPHS / "splash_preview.json"
+    assert graph_path("splash_preview.json", GRAPHS) == GRAPHS / "splash_preview.json"
+    with pytest.raises(CommandError, match="must be a number"):
+        parse_graph("splash_preview:soon")
+    with pytest.raises(CommandError, match="positive"):
+        parse_graph("splash_preview:-1")
+    with pytest.raises(CommandError, match="did you mean 'splash_preview'"):
+        graph_path("splsh_preview", GRAPHS)
+    with pytest.raises(CommandError, match="KEY=VALUE"):
+        parse_env(["OMP_NUM_THREADS"])
+    assert parse_env(["A=1", "B="]) == {"A": "1", "B": ""}
+
+
+def test_bad_input_is_one_line_and_exit_2(capsys, tmp_path):
+    assert cli_main(["bench", "realtime", "--graphs", "nope"]) == 2
+    assert cli_main(["bench", "realtime", "--rounds", "0", "--graphs", "hydrostatic"]) == 2
+    assert cli_main(["bench", "realtime", "--baseline-python", str(tmp_path / "none")]) == 2
+    broken = tmp_path / "broken.json"
+    broken.write_text("{")
+    assert cli_main(["bench", "realtime", "--graphs", str(broken), "--rounds", "1"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 4 and all(line.startswith("error: ") for line in err), err
+    assert "no shipped graph" in err[0] and "--rounds" in err[1] and "cannot run" in err[2]
+    assert "the run failed (exit 2)" in err[3]
