@@ -23,9 +23,9 @@ def test_rounds_alternate_with_a_baseline_and_run_what_an_in_process_run_does(tm
     result = realtime([("splash_preview", until)], rounds=2,
                       baseline_env={"OMP_NUM_THREADS": "1"}, threads=2, log=seen.append)
     rows = result["rows"]
-    # baseline first in every round, then this code
+    # baseline first in even rounds, this code first in odd ones
     assert [(r["round"], r["arm"]) for r in rows] == [
-        (0, "baseline"), (0, "this"), (1, "baseline"), (1, "this")]
+        (0, "baseline"), (0, "this"), (1, "this"), (1, "baseline")]
     for r in rows:
         assert r["steps"] == expected.steps and r["time"] == pytest.approx(until, abs=1e-9)
         assert r["particles"] == expected.state["fluid"].n
@@ -39,7 +39,9 @@ def test_rounds_alternate_with_a_baseline_and_run_what_an_in_process_run_does(tm
     assert entry["this"]["realtime_median"] == pytest.approx(until / (sum(this) / 2))
     assert entry["this"]["rounds_realtime"] == sum(1 for w in this if w <= until)
     pairs = [t / b for t, b in zip([r["wall_s"] for r in rows if r["arm"] == "this"], base)]
+    assert len(pairs) == 2
     assert entry["ratio_median"] == pytest.approx(sum(pairs) / 2)
+    assert (entry["ratio_min"], entry["ratio_max"]) == (min(pairs), max(pairs))
     assert result["arms"]["baseline"]["env"] == {"OMP_NUM_THREADS": "1"}
 
 

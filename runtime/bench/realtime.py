@@ -15,10 +15,14 @@ over 0.3 s and the obstacle preview over 0.6 s, each at least as fast as real ti
 (``realtime`` = simulated / wall seconds, at least 1).
 
 With a baseline (another interpreter with its own sphgraph installed, which runs its own
-shipped graph of the same name, and/or environment variables set for it) the two alternate,
-baseline first, round by round, and each round's ratio is this code's wall time over the
-baseline's: on a shared machine whose speed drifts within minutes, only figures taken side
-by side compare (docs/benchmarks.md). A benchmark command, never a timed test.
+shipped graph of the same name, and/or environment variables set for it) the two alternate
+round by round, and each round's ratio is this code's wall time over the baseline's: on a
+shared machine whose speed drifts within minutes, only figures taken side by side compare
+(docs/benchmarks.md). The order swaps every round (baseline first in even rounds, this code
+first in odd ones), so that neither side is always the first of a pair. Run a null comparison
+(``--baseline-env X=1``: the same code on both sides) to see the machine's noise: on the 2-core
+VM in a slow hour, two such runs of 8 rounds gave median pairs of 0.86 and 1.08 for the
+obstacle preview, 0.91 and 1.25 for the splash. A benchmark command, never a timed test.
 """
 from __future__ import annotations
 
@@ -141,7 +145,7 @@ def realtime(graphs: list[tuple[str, float | None]], rounds: int = 5,
     rows = []
     for k in range(int(rounds)):
         for name, until, paths in plan:
-            for arm, python, _, arm_env in arms:
+            for arm, python, _, arm_env in (arms if k % 2 == 0 else arms[::-1]):
                 report = run_once(python, paths[arm], until, arm_env, device)
                 row = {"graph": name, "arm": arm, "round": k, "steps": report["steps"],
                        "time": report["time"], "wall_s": report["wall_s"],
@@ -161,7 +165,9 @@ def realtime(graphs: list[tuple[str, float | None]], rounds: int = 5,
         if len(arms) == 2:
             this = [r["wall_s"] for r in rows if r["graph"] == name and r["arm"] == "this"]
             base = [r["wall_s"] for r in rows if r["graph"] == name and r["arm"] == "baseline"]
-            entry["ratio_median"] = statistics.median(t / b for t, b in zip(this, base))
+            ratios = [t / b for t, b in zip(this, base)]
+            entry["ratio_median"] = statistics.median(ratios)
+            entry["ratio_min"], entry["ratio_max"] = min(ratios), max(ratios)
         result["summary"][name] = entry
     return result
 
@@ -175,7 +181,8 @@ def describe(name: str, entry: dict) -> str:
                          f"{s['wall_s_median']:.3f}: {s['realtime_median']:.2f}x real time, "
                          f"{s['rounds_realtime']}/{s['rounds']} rounds real time)")
     ratio = entry.get("ratio_median")
-    tail = f"; this / baseline, median pair {ratio:.3f}" if ratio is not None else ""
+    tail = (f"; this / baseline, median pair {ratio:.3f} ({entry['ratio_min']:.2f}-"
+            f"{entry['ratio_max']:.2f})" if ratio is not None else "")
     s = entry["this"]
     return f"{name}: {s['steps']} steps to {s['sim_s']:g} s; " + "; ".join(parts) + tail
 
