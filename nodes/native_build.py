@@ -113,10 +113,11 @@ def build_directory(name: str, source: Path) -> Path:
 def default_build_root() -> str:
     """torch's default extensions root, ``cpp_extension.get_default_build_root()``, computed
     as that function does without importing ``torch.utils.cpp_extension``: the import pulls
-    in setuptools, about 0.1 s, which a process that only loads finished builds would pay
-    inside its first run's step loop (the first native kernel loads its module). Falls back to
-    the import if torch's cache-dir helper is not where it was (tests/test_native_build.py
-    checks that the two agree)."""
+    in setuptools (0.03 s in a process that has prepared a graph, 0.11 s after a bare
+    ``import torch``), which a process that only loads finished builds would pay inside its
+    first run's step loop (the first native kernel loads its module). Falls back to the
+    import if torch's cache-dir helper is not where it was (tests/test_native_search.py checks
+    that the two agree)."""
     try:
         from torch._appdirs import user_cache_dir
     except ImportError:

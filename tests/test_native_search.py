@@ -456,12 +456,16 @@ def test_a_killed_builders_lock_never_stops_the_next_process():
 def test_loading_finished_builds_imports_no_build_machinery(tmp_path, monkeypatch):
     """The default build root is torch's own (``cpp_extension.get_default_build_root``, also
     under another cache home), found without importing ``torch.utils.cpp_extension``: that
-    import pulls in setuptools (about 0.1 s), which a process loading finished builds paid in
-    its first run's step loop."""
+    import pulls in setuptools (0.03 s in a run's process), which a process loading finished
+    builds paid in its first run's step loop. Both builds are made here first, so that the
+    fresh process only loads them."""
     import subprocess
     import sys
     from torch.utils import cpp_extension
-    from sphgraph.nodes.native_build import default_build_root
+    from sphgraph.nodes.native_build import NEIGHBOUR_SEARCH, PAIR_KERNELS, default_build_root
+    for ext in (NEIGHBOUR_SEARCH, PAIR_KERNELS):
+        ext.load()
+        assert ext.module is not None, ext.error
     assert default_build_root() == cpp_extension.get_default_build_root()
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
     assert default_build_root() == cpp_extension.get_default_build_root()

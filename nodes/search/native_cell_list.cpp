@@ -47,6 +47,7 @@
 
 #include <algorithm>
 #include <array>
+#include <atomic>
 #include <cmath>
 #include <cstdint>
 #include <cstring>
@@ -185,17 +186,17 @@ at::Tensor empty_int64(int64_t n) {
 template <typename F>
 void parallel_blocks(int64_t nblocks, const F& body) {
   std::exception_ptr error;
-  bool failed = false;
+  std::atomic<bool> failed{false};   // read by every thread, set under the critical section
 #pragma omp parallel for schedule(dynamic, 1)
   for (int64_t b = 0; b < nblocks; ++b) {
-    if (failed) continue;
+    if (failed.load(std::memory_order_relaxed)) continue;
     try {
       body(b);
     } catch (...) {
 #pragma omp critical
       {
-        if (!failed) error = std::current_exception();
-        failed = true;
+        if (!failed.load(std::memory_order_relaxed)) error = std::current_exception();
+        failed.store(true, std::memory_order_relaxed);
       }
     }
   }

@@ -14,15 +14,17 @@ end time (default: the graph's own). The defaults are the issue's bars: the spla
 over 0.3 s and the obstacle preview over 0.6 s, each at least as fast as real time
 (``realtime`` = simulated / wall seconds, at least 1).
 
-With a baseline (another interpreter with its own sphgraph installed, which runs its own
-shipped graph of the same name, and/or environment variables set for it) the two alternate
-round by round, and each round's ratio is this code's wall time over the baseline's: on a
-shared machine whose speed drifts within minutes, only figures taken side by side compare
-(docs/benchmarks.md). The order swaps every round (baseline first in even rounds, this code
-first in odd ones), so that neither side is always the first of a pair. Run a null comparison
-(``--baseline-env X=1``: the same code on both sides) to see the machine's noise: on the 2-core
-VM in a slow hour, two such runs of 8 rounds gave median pairs of 0.86 and 1.08 for the
-obstacle preview, 0.91 and 1.25 for the splash. A benchmark command, never a timed test.
+With a baseline, the two alternate round by round, and each round's ratio is this code's
+wall time over the baseline's: on a shared machine whose speed drifts within minutes, only
+figures taken side by side compare (docs/benchmarks.md). The baseline is another interpreter
+with its own sphgraph installed (``--baseline-python``: it runs its own shipped graph of the
+same name), and/or environment variables set for its runs (``--baseline-env``; alone, the
+baseline is this code and its graphs). The order swaps every round (baseline first in even
+rounds, this code first in odd ones), so that neither side is always the first of a pair.
+Run a null comparison (``--baseline-env X=1``: the same code on both sides) to see what the
+machine's noise alone gives: on the 2-core VM in a slow hour, three such runs
+(``bench/results/realtime_null*_2026-12-24.json``) gave median pairs of 0.91-1.25 for the
+splash preview and 0.86-1.10 for the obstacle. A benchmark command, never a timed test.
 """
 from __future__ import annotations
 
@@ -57,11 +59,14 @@ def parse_graph(item: str) -> tuple[str, float | None]:
 
 
 def graph_path(name: str, graphs_dir: Path) -> Path:
-    """A file as given, else the shipped graph ``graphs_dir/NAME.json``; a CommandError with
-    the closest shipped names when neither exists."""
+    """A file as given, else (a bare name, ``NAME`` or ``NAME.json``) the shipped graph
+    ``graphs_dir/NAME.json``; a CommandError, with the closest shipped name for a bare one,
+    when neither exists. A path with a folder is never replaced by a shipped graph."""
     given = Path(name)
     if given.suffix == ".json" and given.is_file():
         return given
+    if given.parent != Path("."):
+        raise CommandError(f"--graphs: no graph file {name!r}")
     shipped = graphs_dir / f"{given.stem if given.suffix == '.json' else name}.json"
     if shipped.is_file():
         return shipped
@@ -88,16 +93,27 @@ def shipped_graphs(python: str) -> Path:
         out = subprocess.run([python, "-c", code], capture_output=True, text=True, timeout=120)
     except OSError as e:
         raise CommandError(f"--baseline-python {python}: cannot run it ({e.strerror})") from None
+    except subprocess.TimeoutExpired:
+        raise CommandError(f"--baseline-python {python}: no answer in 120 s") from None
     if out.returncode != 0:
         tail = (out.stderr.strip().splitlines() or ["no output"])[-1]
         raise CommandError(f"--baseline-python {python}: cannot import sphgraph ({tail})")
-    return Path(out.stdout.strip())
+    last = (out.stdout.strip().splitlines() or [""])[-1].strip()
+    if not last or not Path(last).is_absolute() or not Path(last).is_dir():
+        raise CommandError(f"--baseline-python {python}: did not print sphgraph's graphs "
+                           "folder (is it a Python with sphgraph installed?)")
+    return Path(last)
+
+
+REPORT_KEYS = ("steps", "time", "wall_s")
 
 
 def run_once(python: str, graph: Path, until: float | None, env: dict[str, str],
-             device: str | None = None) -> dict:
+             device: str | None = None, arm: str = "this") -> dict:
     """One ``sphgraph run --json`` in a fresh process, its log in a temporary folder: the
-    run's report (steps, time, wall_s, particles, threads)."""
+    run's report (steps, time, wall_s, particles, threads); a CommandError naming the graph
+    and the arm when the run fails, times out or reports something else."""
+    where = f"{graph} ({arm})"
     with tempfile.TemporaryDirectory(prefix="sphgraph-realtime-") as out:
         cmd = [python, "-m", "sphgraph.runtime.cli", "run", str(graph), "--json", "--quiet",
                "--out", out]
@@ -105,15 +121,25 @@ def run_once(python: str, graph: Path, until: float | None, env: dict[str, str],
             cmd += ["--until", repr(until)]
         if device is not None:
             cmd += ["--device", device]
-        proc = subprocess.run(cmd, capture_output=True, text=True, timeout=RUN_TIMEOUT_S,
-                              env={**os.environ, **env})
+        try:
+            proc = subprocess.run(cmd, capture_output=True, text=True, timeout=RUN_TIMEOUT_S,
+                                  env={**os.environ, **env})
+        except OSError as e:
+            raise CommandError(f"{where}: cannot start {python} ({e.strerror})") from None
+        except subprocess.TimeoutExpired:
+            raise CommandError(f"{where}: the run took longer than {RUN_TIMEOUT_S} s") from None
     if proc.returncode != 0:
         tail = (proc.stderr.strip().splitlines() or ["no output"])[-1]
-        raise CommandError(f"{graph}: the run failed (exit {proc.returncode}): {tail}")
+        raise CommandError(f"{where}: the run failed (exit {proc.returncode}): {tail}")
     lines = [ln for ln in proc.stdout.splitlines() if ln.startswith("{")]
-    if not lines:
-        raise CommandError(f"{graph}: the run printed no JSON report")
-    return json.loads(lines[-1])
+    try:
+        report = json.loads(lines[-1]) if lines else None
+    except json.JSONDecodeError:
+        report = None
+    if not isinstance(report, dict) or any(k not in report for k in REPORT_KEYS):
+        raise CommandError(f"{where}: the run printed no JSON report with "
+                           f"{', '.join(REPORT_KEYS)} (an sphgraph without `run --json`?)")
+    return report
 
 
 def summary(rows: list[dict]) -> dict:
@@ -130,10 +156,17 @@ def summary(rows: list[dict]) -> dict:
 
 def realtime(graphs: list[tuple[str, float | None]], rounds: int = 5,
              baseline_python: str | None = None, baseline_env: dict[str, str] | None = None,
-             threads: int | None = None, device: str | None = None, log=print) -> dict:
+             threads: int | None = None, device: str | None = None, log=print,
+             out: str | Path | None = None) -> dict:
     """Every graph for ``rounds`` rounds, alternating with the baseline when one is given
-    (module docstring); the rows, a summary per graph and arm, the machine."""
+    (module docstring); the rows, a summary per graph and arm, the machine. With ``out``, the
+    result so far is written after every run (``complete`` false until the last), so a run
+    that fails in a late round leaves the earlier ones."""
     positive(rounds, "--rounds", integer=True)
+    names = [name for name, _ in graphs]
+    repeated = sorted({n for n in names if names.count(n) > 1})
+    if repeated:
+        raise CommandError(f"--graphs: {', '.join(repeated)} given twice (one end time each)")
     env = {} if threads is None else {"OMP_NUM_THREADS": str(threads)}
     arms = [("this", sys.executable, GRAPHS, env)]
     if baseline_python or baseline_env:
@@ -142,11 +175,17 @@ def realtime(graphs: list[tuple[str, float | None]], rounds: int = 5,
         arms.insert(0, ("baseline", python, folder, {**env, **(baseline_env or {})}))
     plan = [(name, until, {arm: graph_path(name, folder) for arm, _, folder, _ in arms})
             for name, until in graphs]
-    rows = []
+    result = {"benchmark": "realtime", "machine": machine(device or "auto"),
+              "rounds": int(rounds), "complete": False,
+              "arms": {arm: {"python": python, "env": arm_env,
+                             "graphs": {name: str(paths[arm]) for name, _, paths in plan}}
+                       for arm, python, _, arm_env in arms},
+              "rows": [], "summary": {}}
+    rows = result["rows"]
     for k in range(int(rounds)):
         for name, until, paths in plan:
             for arm, python, _, arm_env in (arms if k % 2 == 0 else arms[::-1]):
-                report = run_once(python, paths[arm], until, arm_env, device)
+                report = run_once(python, paths[arm], until, arm_env, device, arm)
                 row = {"graph": name, "arm": arm, "round": k, "steps": report["steps"],
                        "time": report["time"], "wall_s": report["wall_s"],
                        "particles": report.get("particles"), "threads": report.get("threads")}
@@ -154,22 +193,31 @@ def realtime(graphs: list[tuple[str, float | None]], rounds: int = 5,
                 log(f"  round {k} {name:<28} {arm:<8} {row['steps']:>5} steps to "
                     f"{row['time']:g} s in {row['wall_s']:.3f} s "
                     f"({row['time'] / row['wall_s']:.2f}x real time)")
-    result = {"benchmark": "realtime", "machine": machine(device or "auto"),
-              "rounds": int(rounds),
-              "arms": {arm: {"python": python, "env": arm_env}
-                       for arm, python, _, arm_env in arms},
-              "rows": rows, "summary": {}}
-    for name, _, _ in plan:
+                if out:
+                    write_json(out, result)
+    result["summary"] = summarise(rows, names, [arm for arm, *_ in arms])
+    result["complete"] = True
+    if out:
+        write_json(out, result)
+    return result
+
+
+def summarise(rows: list[dict], names: list[str], arms: list[str]) -> dict:
+    """Per graph, each arm's :func:`summary`; with two arms, this code's wall time over the
+    baseline's in each round (pairs matched by round): their median, min and max."""
+    table = {}
+    for name in names:
         entry = {arm: summary([r for r in rows if r["graph"] == name and r["arm"] == arm])
-                 for arm, *_ in arms}
+                 for arm in arms}
         if len(arms) == 2:
-            this = [r["wall_s"] for r in rows if r["graph"] == name and r["arm"] == "this"]
-            base = [r["wall_s"] for r in rows if r["graph"] == name and r["arm"] == "baseline"]
-            ratios = [t / b for t, b in zip(this, base)]
+            walls = {(r["arm"], r["round"]): r["wall_s"] for r in rows if r["graph"] == name}
+            ratios = [walls[("this", k)] / walls[("baseline", k)]
+                      for k in sorted({k for _, k in walls})
+                      if ("this", k) in walls and ("baseline", k) in walls]
             entry["ratio_median"] = statistics.median(ratios)
             entry["ratio_min"], entry["ratio_max"] = min(ratios), max(ratios)
-        result["summary"][name] = entry
-    return result
+        table[name] = entry
+    return table
 
 
 def describe(name: str, entry: dict) -> str:
@@ -216,9 +264,7 @@ def cmd_realtime(args) -> int:
         positive(args.threads, "--threads", integer=True)
     result = realtime(graphs, args.rounds, args.baseline_python, parse_env(args.baseline_env),
                       args.threads, args.device,
-                      log=(lambda *a, **k: None) if args.json else print)
-    if args.out:
-        write_json(args.out, result)
+                      log=(lambda *a, **k: None) if args.json else print, out=args.out)
     if args.json:
         print(json_line(result))
     else:
