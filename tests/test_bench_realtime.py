@@ -44,6 +44,7 @@ def test_rounds_alternate_with_a_baseline_and_run_what_an_in_process_run_does(tm
     assert entry["ratio_median"] == pytest.approx(sum(pairs) / 2)
     assert (entry["ratio_min"], entry["ratio_max"]) == (min(pairs), max(pairs))
     assert result["arms"]["baseline"]["env"] == {"OMP_NUM_THREADS": "1"}
+    assert result["arms"]["baseline"]["threads"] == [1] and result["arms"]["this"]["threads"] == [2]
 
 
 def test_the_cli_writes_the_result_and_a_baseline_interpreter_runs_its_own_graphs(

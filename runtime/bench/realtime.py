@@ -196,6 +196,9 @@ def realtime(graphs: list[tuple[str, float | None]], rounds: int = 5,
                 if out:
                     write_json(out, result)
     result["summary"] = summarise(rows, names, [arm for arm, *_ in arms])
+    for arm, *_ in arms:         # the runs' own thread counts (machine's are this process's)
+        result["arms"][arm]["threads"] = sorted({r["threads"] for r in rows
+                                                 if r["arm"] == arm and r["threads"]})
     result["complete"] = True
     if out:
         write_json(out, result)
