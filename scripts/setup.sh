@@ -32,6 +32,10 @@ done
 PY=${PYTHON:-python3}
 [ -x .venv/bin/python ] || "$PY" -m venv .venv
 PIP=".venv/bin/python -m pip"
+# a download cut off mid-way (a 68 MB wheel failed so once, six tries in a row) is resumed and
+# retried more than pip's defaults do; a pip too old for an option ignores its variable
+export PIP_RETRIES="${PIP_RETRIES:-10}" PIP_RESUME_RETRIES="${PIP_RESUME_RETRIES:-20}"
+export PIP_DEFAULT_TIMEOUT="${PIP_DEFAULT_TIMEOUT:-60}"
 $PIP install -q --upgrade pip setuptools wheel
 .venv/bin/python -c "import torch" 2>/dev/null || $PIP install -q torch==2.13.0
 $PIP install -q -e ".[$EXTRAS]"
