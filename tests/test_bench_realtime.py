@@ -145,7 +145,7 @@ def test_bad_input_is_one_line_and_exit_2(capsys, tmp_path):
     assert cli_main(["bench", "realtime", "--threads", "0"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 7 and all(line.startswith("error: ") for line in err), err
-    assert "no shipped graph" in err[0] and "--rounds" in err[1] and "cannot run" in err[2]
+    assert "no shipped graph" in err[0] and "--rounds" in err[1] and "cannot start" in err[2]
     assert "the run failed (exit 2)" in err[3] and "(this)" in err[3]
     assert "did not print sphgraph's graphs folder" in err[4]
     assert "given twice" in err[5] and "--threads" in err[6]

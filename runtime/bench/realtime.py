@@ -86,22 +86,32 @@ def parse_env(items: list[str]) -> dict[str, str]:
     return env
 
 
+def _call(cmd: list[str], where: str, timeout: float, failed: str,
+          env: dict[str, str] | None = None) -> subprocess.CompletedProcess:
+    """``cmd`` run to its end; a CommandError naming ``where`` when it cannot start, runs past
+    ``timeout`` seconds or exits non-zero (``failed``, the exit code and its last stderr
+    line)."""
+    try:
+        proc = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, env=env)
+    except OSError as e:
+        raise CommandError(f"{where}: cannot start {cmd[0]} ({e.strerror})") from None
+    except subprocess.TimeoutExpired:
+        raise CommandError(f"{where}: no answer in {timeout:g} s") from None
+    if proc.returncode != 0:
+        tail = (proc.stderr.strip().splitlines() or ["no output"])[-1]
+        raise CommandError(f"{where}: {failed} (exit {proc.returncode}): {tail}")
+    return proc
+
+
 def shipped_graphs(python: str) -> Path:
     """The graphs folder of the sphgraph that ``python`` imports."""
-    code = "import sphgraph.graphs as g; print(g.DIR)"
-    try:
-        out = subprocess.run([python, "-c", code], capture_output=True, text=True, timeout=120)
-    except OSError as e:
-        raise CommandError(f"--baseline-python {python}: cannot run it ({e.strerror})") from None
-    except subprocess.TimeoutExpired:
-        raise CommandError(f"--baseline-python {python}: no answer in 120 s") from None
-    if out.returncode != 0:
-        tail = (out.stderr.strip().splitlines() or ["no output"])[-1]
-        raise CommandError(f"--baseline-python {python}: cannot import sphgraph ({tail})")
+    where = f"--baseline-python {python}"
+    out = _call([python, "-c", "import sphgraph.graphs as g; print(g.DIR)"], where, 120,
+                "cannot import sphgraph")
     last = (out.stdout.strip().splitlines() or [""])[-1].strip()
     if not last or not Path(last).is_absolute() or not Path(last).is_dir():
-        raise CommandError(f"--baseline-python {python}: did not print sphgraph's graphs "
-                           "folder (is it a Python with sphgraph installed?)")
+        raise CommandError(f"{where}: did not print sphgraph's graphs folder (is it a Python "
+                           "with sphgraph installed?)")
     return Path(last)
 
 
@@ -121,16 +131,7 @@ def run_once(python: str, graph: Path, until: float | None, env: dict[str, str],
             cmd += ["--until", repr(until)]
         if device is not None:
             cmd += ["--device", device]
-        try:
-            proc = subprocess.run(cmd, capture_output=True, text=True, timeout=RUN_TIMEOUT_S,
-                                  env={**os.environ, **env})
-        except OSError as e:
-            raise CommandError(f"{where}: cannot start {python} ({e.strerror})") from None
-        except subprocess.TimeoutExpired:
-            raise CommandError(f"{where}: the run took longer than {RUN_TIMEOUT_S} s") from None
-    if proc.returncode != 0:
-        tail = (proc.stderr.strip().splitlines() or ["no output"])[-1]
-        raise CommandError(f"{where}: the run failed (exit {proc.returncode}): {tail}")
+        proc = _call(cmd, where, RUN_TIMEOUT_S, "the run failed", env={**os.environ, **env})
     lines = [ln for ln in proc.stdout.splitlines() if ln.startswith("{")]
     try:
         report = json.loads(lines[-1]) if lines else None
