@@ -37,7 +37,8 @@ import tempfile
 from pathlib import Path
 
 from sphgraph.graph.errors import did_you_mean
-from sphgraph.runtime.bench.common import GRAPHS, machine, positive, write_json
+from sphgraph.runtime.bench.common import GRAPHS, json_line, machine, parse_list, positive, \
+    write_json
 from sphgraph.runtime.errors import CommandError
 
 DEFAULT_GRAPHS = "splash_preview:0.3,dam_break_obstacle_preview:0.6"
@@ -262,7 +263,6 @@ def add_parser(sub) -> None:
 
 
 def cmd_realtime(args) -> int:
-    from sphgraph.runtime.bench.common import json_line, parse_list
     graphs = [parse_graph(g) for g in parse_list(args.graphs, str, "--graphs")]
     if args.threads is not None:
         positive(args.threads, "--threads", integer=True)
