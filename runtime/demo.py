@@ -14,8 +14,10 @@ guided). Every run logs ``/particles`` at the same frame times, so they compare 
 
 The window is the preview graph's ``run.end_time`` unless ``--until`` says otherwise; ``--set
 NODE.PARAM=VALUE`` applies to every run whose graph has that node (``run.*`` to all), so a
-variant of a scene is one command (``--set drop.velocity=[0,-2,0]``); the demo itself sets
-``res.level`` (``--lr``, ``--hr``) and the controllers' ``keyframes``.
+variant of a scene is one command (``--set drop.velocity=[0,-2,0]``); ``--lr-set`` applies to
+the preview alone and ``--hr-set`` to the HR runs alone (a faster preview, ``--lr-set
+solver.cfl=0.8``, against the same HR runs); the demo itself sets ``res.level`` (``--lr``,
+``--hr``) and the controllers' ``keyframes``.
 """
 from __future__ import annotations
 
@@ -40,10 +42,11 @@ RESERVED = ("res.level", "match.keyframes")   # the demo sets these itself
 VELOCITIES = "particles.velocity=true"         # and this, before the user's --set
 
 
-def user_sets(paths: list[Path], sets: list[str]) -> list[list[str]]:
-    """For each graph file, the ``--set`` assignments it can take: those naming one of its nodes
+def user_sets(paths: list[Path], sets: list[str], flag: str = "--set",
+              where: str = "any graph of the demo") -> list[list[str]]:
+    """For each graph file, the ``flag`` assignments it can take: those naming one of its nodes
     whose type has that parameter (``run.*``: every graph). A CommandError for an assignment no
-    graph of the demo can take, or one the demo makes itself."""
+    graph of ``paths`` (``where``, in words) can take, or one the demo makes itself."""
     from sphgraph.graph.errors import GraphError, did_you_mean
     from sphgraph.graph.loader import load_graph
     from sphgraph.runtime.session import default_registry
@@ -61,10 +64,10 @@ def user_sets(paths: list[Path], sets: list[str]) -> list[list[str]]:
         key = a.partition("=")[0].strip()
         node, _, param = key.partition(".")
         if key in RESERVED:
-            raise CommandError(f"demo: --set {a!r}: the demo sets {key} itself "
+            raise CommandError(f"demo: {flag} {a!r}: the demo sets {key} itself "
                                "(use --lr / --hr for the levels)")
         if node != "run" and node not in every:
-            raise CommandError(f"demo: --set {a!r}: no node '{node}' in any graph of the demo"
+            raise CommandError(f"demo: {flag} {a!r}: no node '{node}' in {where}"
                                f"{did_you_mean(node, every)}")
         taken = False
         for i, g in enumerate(graphs):
@@ -73,18 +76,21 @@ def user_sets(paths: list[Path], sets: list[str]) -> list[list[str]]:
                 out[i].append(a)
                 taken = True
         if not taken:
-            raise CommandError(f"demo: --set {a!r}: no node '{node}' of the demo's graphs has "
-                               f"a parameter '{param}'")
+            raise CommandError(f"demo: {flag} {a!r}: no node '{node}' in {where} has a "
+                               f"parameter '{param}'")
     return out
 
 
 def run_demo(scene: str, out: str | Path, lr: str = "low", hr: str = "medium",
              until: float | None = None, device: str = "cpu", progress: bool | None = None,
              graphs: Path = GRAPHS, log=print, sets: list[str] | None = None,
-             only: list[str] | None = None) -> dict:
+             only: list[str] | None = None, lr_sets: list[str] | None = None,
+             hr_sets: list[str] | None = None) -> dict:
     """Run the five runs and the comparison; returns what ``compare.json`` holds. ``only``:
     the controlled runs to make (``standard``, ``blended``, ``guided``; default all); the
-    preview and the uncontrolled run are always made."""
+    preview and the uncontrolled run are always made. ``sets`` go to every run that can take
+    them, ``lr_sets`` to the preview alone, ``hr_sets`` to the HR runs alone (each applied
+    after ``sets``)."""
     from sphgraph.runtime.session import prepare, run_graph
     if scene not in SCENES:
         raise CommandError(f"demo: unknown scene {scene!r}; expected one of {', '.join(SCENES)}")
@@ -103,6 +109,10 @@ def run_demo(scene: str, out: str | Path, lr: str = "low", hr: str = "medium",
     # every run logs its particles' velocities (graphs/dam_break_obstacle.json leaves them out
     # of its 6 s log): the match-point velocity error and the detail figures read them
     extra = user_sets([path for _, path, _, _ in plan], [VELOCITIES] + list(sets or []))
+    extra[0] += user_sets([plan[0][1]], list(lr_sets or []), "--lr-set", "the preview's graph")[0]
+    for i, more in enumerate(user_sets([path for _, path, _, _ in plan[1:]],
+                                       list(hr_sets or []), "--hr-set", "any HR graph"), 1):
+        extra[i] += more
     preps = [(d, prepare(path, own + more), label)
              for (d, path, own, label), more in zip(plan, extra)]
     end = until if until is not None else preps[0][1].graph.run.end_time
@@ -124,7 +134,8 @@ def run_demo(scene: str, out: str | Path, lr: str = "low", hr: str = "medium",
     labelled = {label: out / d / "run.mcap" for d, _, label in runs}
     cmp = compare_runs(keyframes, labelled)
     report = {"scene": scene, "lr": lr, "hr": hr, "until": end, "device": device,
-              "sets": list(sets or []),
+              "sets": list(sets or []), "lr_sets": list(lr_sets or []),
+              "hr_sets": list(hr_sets or []),
               "machine": f"{cpu_model()}, {os.cpu_count()} cores",
               "date": time.strftime("%Y-%m-%d"), "lr_run": results["lr"], "runs": {},
               "definitions": cmp.get("definitions")}
@@ -247,7 +258,7 @@ def cmd_demo(args) -> int:
         raise CommandError("demo: give a SCENE and --out DIR (or --list)")
     run_demo(args.scene, args.out, lr=args.lr, hr=args.hr, until=args.until,
              device=args.device, progress=None if not args.quiet else False,
-             sets=args.set or [],
+             sets=args.set or [], lr_sets=args.lr_set or [], hr_sets=args.hr_set or [],
              only=[o.strip() for o in args.only.split(",") if o.strip()] if args.only else None)
     print(f"wrote {args.out}/compare.json, {args.out}/side_by_side.png, "
           f"{args.out}/distance.png")
@@ -267,6 +278,11 @@ def add_parser(sub) -> None:
     p.add_argument("--set", action="append", metavar="NODE.PARAM=VALUE",
                    help="applied to every run whose graph has the node (run.* to all); "
                         "repeatable")
+    p.add_argument("--lr-set", action="append", metavar="NODE.PARAM=VALUE",
+                   help="applied to the preview alone, after --set (e.g. solver.cfl=0.8 for "
+                        "a faster preview); repeatable")
+    p.add_argument("--hr-set", action="append", metavar="NODE.PARAM=VALUE",
+                   help="applied to the HR runs alone, after --set; repeatable")
     p.add_argument("--only", metavar="MODES", help="controlled runs to make, comma-separated: "
                    "standard, blended, guided (default all; the preview and the uncontrolled "
                    "run always)")

@@ -31,7 +31,7 @@ def test_set_goes_to_the_graphs_whose_node_has_the_parameter():
 
 @pytest.mark.parametrize("bad, says", [
     ("viscosty.nu=1", "no node 'viscosty' in any graph of the demo (did you mean 'viscosity'?)"),
-    ("match.bogus=1", "no node 'match' of the demo's graphs has a parameter 'bogus'"),
+    ("match.bogus=1", "no node 'match' in any graph of the demo has a parameter 'bogus'"),
     ("res.level=high", "the demo sets res.level itself"),
     ("match.keyframes=x.mcap", "the demo sets match.keyframes itself"),
 ])
@@ -63,6 +63,35 @@ def test_demo_applies_sets_to_every_run_that_has_the_node(tmp_path):
     saved = json.loads((out / "compare.json").read_text())
     assert saved["runs"]["hr_guided"]["detail"]["kinetic_energy"] > 0
     assert (out / "side_by_side.png").stat().st_size > 0
+
+
+def test_lr_set_reaches_the_preview_alone_and_hr_set_the_hr_runs_alone(tmp_path):
+    out = tmp_path / "demo"
+    report = run_demo("splash", out, lr="low", hr="low", until=0.02, progress=False,
+                      log=lambda *a: None, only=["guided"], sets=["solver.cfl=0.3"],
+                      lr_sets=["solver.cfl=0.8"], hr_sets=["match.position_time=0.05"])
+    assert (report["sets"], report["lr_sets"], report["hr_sets"]) == \
+        (["solver.cfl=0.3"], ["solver.cfl=0.8"], ["match.position_time=0.05"])
+    cfl = {}
+    for d in ("lr", "hr", "hr_guided"):
+        nodes = {n["id"]: n for n in open_log(out / d / "run.mcap").graph["nodes"]}
+        cfl[d] = nodes["solver"]["params"]["cfl"]
+        if d == "hr_guided":
+            assert nodes["match"]["params"]["position_time"] == 0.05
+    assert cfl == {"lr": 0.8, "hr": 0.3, "hr_guided": 0.3}      # after --set, on the preview
+
+
+@pytest.mark.parametrize("flag, bad, says", [
+    ("--lr-set", "match.position_time=1", "--lr-set 'match.position_time=1': no node 'match' "
+     "in the preview's graph"),
+    ("--hr-set", "record.rate=10", "--hr-set 'record.rate=10': no node 'record' in any HR "
+     "graph"),
+    ("--lr-set", "res.level=high", "the demo sets res.level itself"),
+])
+def test_a_per_side_set_its_side_cannot_take_is_a_clear_error(flag, bad, says, capsys):
+    assert main(["demo", "splash", "--out", "unused", flag, bad]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and says in err
 
 
 def test_only_keeps_the_named_controlled_runs_and_the_uncontrolled_one(capsys):
