@@ -39,6 +39,7 @@ RUNS = (  # (directory, graph suffix, label)
 )
 CONTROLLED = tuple(d for d, suffix, _ in RUNS if suffix)
 RESERVED = ("res.level", "match.keyframes")   # the demo sets these itself
+WINDOW = "run.end_time"     # one window for every run: --until, or --set for all of them
 VELOCITIES = "particles.velocity=true"         # and this, before the user's --set
 
 
@@ -46,7 +47,10 @@ def user_sets(paths: list[Path], sets: list[str], flag: str = "--set",
               where: str = "any graph of the demo") -> list[list[str]]:
     """For each graph file, the ``flag`` assignments it can take: those naming one of its nodes
     whose type has that parameter (``run.*``: every graph). A CommandError for an assignment no
-    graph of ``paths`` (``where``, in words) can take, or one the demo makes itself."""
+    graph of ``paths`` (``where``, in words) can take, or one the demo makes itself; one side's
+    flags (any ``flag`` but ``--set``) cannot set the window, which all runs share."""
+    if not sets:
+        return [[] for _ in paths]
     from sphgraph.graph.errors import GraphError, did_you_mean
     from sphgraph.graph.loader import load_graph
     from sphgraph.runtime.session import default_registry
@@ -66,6 +70,9 @@ def user_sets(paths: list[Path], sets: list[str], flag: str = "--set",
         if key in RESERVED:
             raise CommandError(f"demo: {flag} {a!r}: the demo sets {key} itself "
                                "(use --lr / --hr for the levels)")
+        if key == WINDOW and flag != "--set":
+            raise CommandError(f"demo: {flag} {a!r}: every run of the demo covers the same "
+                               "window (use --until)")
         if node != "run" and node not in every:
             raise CommandError(f"demo: {flag} {a!r}: no node '{node}' in {where}"
                                f"{did_you_mean(node, every)}")
@@ -258,7 +265,7 @@ def cmd_demo(args) -> int:
         raise CommandError("demo: give a SCENE and --out DIR (or --list)")
     run_demo(args.scene, args.out, lr=args.lr, hr=args.hr, until=args.until,
              device=args.device, progress=None if not args.quiet else False,
-             sets=args.set or [], lr_sets=args.lr_set or [], hr_sets=args.hr_set or [],
+             sets=args.set, lr_sets=args.lr_set, hr_sets=args.hr_set,
              only=[o.strip() for o in args.only.split(",") if o.strip()] if args.only else None)
     print(f"wrote {args.out}/compare.json, {args.out}/side_by_side.png, "
           f"{args.out}/distance.png")

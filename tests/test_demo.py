@@ -68,17 +68,21 @@ def test_demo_applies_sets_to_every_run_that_has_the_node(tmp_path):
 def test_lr_set_reaches_the_preview_alone_and_hr_set_the_hr_runs_alone(tmp_path):
     out = tmp_path / "demo"
     report = run_demo("splash", out, lr="low", hr="low", until=0.02, progress=False,
-                      log=lambda *a: None, only=["guided"], sets=["solver.cfl=0.3"],
-                      lr_sets=["solver.cfl=0.8"], hr_sets=["match.position_time=0.05"])
+                      log=lambda *a: None, only=["guided"],
+                      sets=["solver.cfl=0.3", "solver.max_dt=0.004"],
+                      lr_sets=["solver.cfl=0.8"],
+                      hr_sets=["solver.max_dt=0.003", "match.position_time=0.05"])
     assert (report["sets"], report["lr_sets"], report["hr_sets"]) == \
-        (["solver.cfl=0.3"], ["solver.cfl=0.8"], ["match.position_time=0.05"])
-    cfl = {}
+        (["solver.cfl=0.3", "solver.max_dt=0.004"], ["solver.cfl=0.8"],
+         ["solver.max_dt=0.003", "match.position_time=0.05"])
+    solver = {}
     for d in ("lr", "hr", "hr_guided"):
         nodes = {n["id"]: n for n in open_log(out / d / "run.mcap").graph["nodes"]}
-        cfl[d] = nodes["solver"]["params"]["cfl"]
+        solver[d] = (nodes["solver"]["params"]["cfl"], nodes["solver"]["params"]["max_dt"])
         if d == "hr_guided":
             assert nodes["match"]["params"]["position_time"] == 0.05
-    assert cfl == {"lr": 0.8, "hr": 0.3, "hr_guided": 0.3}      # after --set, on the preview
+    # each side's flags after --set, on that side alone
+    assert solver == {"lr": (0.8, 0.004), "hr": (0.3, 0.003), "hr_guided": (0.3, 0.003)}
 
 
 @pytest.mark.parametrize("flag, bad, says", [
@@ -87,6 +91,11 @@ def test_lr_set_reaches_the_preview_alone_and_hr_set_the_hr_runs_alone(tmp_path)
     ("--hr-set", "record.rate=10", "--hr-set 'record.rate=10': no node 'record' in any HR "
      "graph"),
     ("--lr-set", "res.level=high", "the demo sets res.level itself"),
+    ("--lr-set", "record.bogus=1", "--lr-set 'record.bogus=1': no node 'record' in the "
+     "preview's graph has a parameter 'bogus'"),
+    ("--hr-set", "run.end_time=0.1", "--hr-set 'run.end_time=0.1': every run of the demo "
+     "covers the same window (use --until)"),
+    ("--lr-set", "run.end_time=0.1", "covers the same window (use --until)"),
 ])
 def test_a_per_side_set_its_side_cannot_take_is_a_clear_error(flag, bad, says, capsys):
     assert main(["demo", "splash", "--out", "unused", flag, bad]) == 2
