@@ -28,7 +28,6 @@ splash preview and 0.86-1.10 for the obstacle. A benchmark command, never a time
 """
 from __future__ import annotations
 
-import json
 import os
 import statistics
 import subprocess
@@ -40,6 +39,7 @@ from sphgraph.graph.errors import did_you_mean
 from sphgraph.runtime.bench.common import GRAPHS, json_line, machine, parse_list, positive, \
     write_json
 from sphgraph.runtime.errors import CommandError
+from sphgraph.runtime.sweep.task import last_json_object
 
 DEFAULT_GRAPHS = "splash_preview:0.3,dam_break_obstacle_preview:0.6"
 RUN_TIMEOUT_S = 3600
@@ -133,12 +133,8 @@ def run_once(python: str, graph: Path, until: float | None, env: dict[str, str],
         if device is not None:
             cmd += ["--device", device]
         proc = _call(cmd, where, RUN_TIMEOUT_S, "the run failed", env={**os.environ, **env})
-    lines = [ln for ln in proc.stdout.splitlines() if ln.startswith("{")]
-    try:
-        report = json.loads(lines[-1]) if lines else None
-    except json.JSONDecodeError:
-        report = None
-    if not isinstance(report, dict) or any(k not in report for k in REPORT_KEYS):
+    report = last_json_object(proc.stdout)
+    if report is None or any(k not in report for k in REPORT_KEYS):
         raise CommandError(f"{where}: the run printed no JSON report with "
                            f"{', '.join(REPORT_KEYS)} (an sphgraph without `run --json`?)")
     return report

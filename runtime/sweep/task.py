@@ -187,10 +187,16 @@ def one_line_error(log: Path, rc: int) -> str | None:
 def last_json_line(log: Path) -> dict[str, Any] | None:
     """The last line of the log that is a JSON object (``sphgraph run --json``'s summary)."""
     try:
-        lines = log.read_text(errors="replace").splitlines()
+        text = log.read_text(errors="replace")
     except OSError:
         return None
-    for line in reversed(lines):
+    return last_json_object(text)
+
+
+def last_json_object(text: str) -> dict[str, Any] | None:
+    """The last line of ``text`` that is a JSON object (``sphgraph run --json``'s summary in
+    a run's output), None if none is."""
+    for line in reversed(text.splitlines()):
         line = line.strip()
         if line.startswith("{") and line.endswith("}"):
             try:
