@@ -72,6 +72,7 @@ from pydantic import Field
 
 from sphgraph.graph import Node
 from sphgraph.nodes import native_pairs, triton_pairs
+from sphgraph.nodes.dfsph_jacobi import solve_density, solve_divergence
 from sphgraph.nodes.forces import pressure_acceleration, pressure_scales
 from sphgraph.nodes.kernels import poly6_coefficient, poly6_grad_scale, spiky_grad_scale, \
     spiky_gradient_normalisation
@@ -79,33 +80,11 @@ from sphgraph.nodes.pairs import PairBody, PairScale, axis_rows, blocked_sum, ga
     native_on, pair_scale
 from sphgraph.nodes.pcisph import prototype_gradient_sums
 from sphgraph.nodes.solvers import SOLVER_INPUTS, SOLVER_OUTPUTS, IterativeSolverParams, \
-    SolverStats, compression_errors, total
+    SolverStats, total
 from sphgraph.nodes.timestep import choose_dt
 from sphgraph.nodes.types import Boundary, Neighbours, Particles
 
 ALPHA_FLOOR = 0.1    # denominator floor of alpha, relative to the prototype particle's
-DIVERGING = 8.0      # a residual max this many times the first one read: the Jacobi iteration
-                     # is diverging (a mode with omega alpha A above 2), so it stops
-
-
-class Best:
-    """The iterate with the lowest mean residual a relaxed Jacobi solve has read, and whether
-    the iteration diverges: a particle whose alpha overestimates its density response (few
-    neighbours, one almost on top of it: the module's docstring) grows by a constant factor per
-    iteration (3.5x measured, the splash preview at 4 ms steps), until NaN. A diverging solve
-    stops at its best iterate instead; the next step starts from the velocities that gives."""
-
-    def __init__(self):
-        self.first, self.err, self.state = None, None, None
-
-    def read(self, err: tuple[float, float], *state) -> bool:
-        """Note this iterate; True when the iteration diverges."""
-        self.first = err if self.first is None else self.first
-        if self.err is None or err[0] < self.err[0]:
-            self.err, self.state = err, state
-        if DIVERGING is None:        # the guard off (tests: what it guards against)
-            return False
-        return not err[1] <= DIVERGING * self.first[1]       # NaN too
 
 
 @functools.lru_cache(maxsize=16)
@@ -176,6 +155,7 @@ class PairGradients:
         if self.walls and boundary.psi.dtype != p.x.dtype:
             self.fused = None
         self._accel, self._accel_version, self._accel_rows = None, -1, None
+        self.whole = True          # a whole solve in one native call where it can (``solve``)
 
     def _fused(self, *tensors: torch.Tensor):
         """The fused kernels when every tensor is a CPU tensor of the particles' dtype (else
@@ -215,8 +195,6 @@ class PairGradients:
             a = pressure_acceleration(p, nb, self.boundary, rho, kappa * rho, accel=accel,
                                       scales=self.scales)
             return v_base + dt * a, kappa
-        h, rho0 = p.support, p.rest_density
-        k = spiky_gradient_normalisation(p.spacing, h)      # as in pressure_acceleration
         version = -1 if accel.is_inference() else accel._version   # no counter: no reuse
         if accel is not self._accel or version < 0 or version != self._accel_version:
             self._accel, self._accel_version = accel, version
@@ -224,9 +202,36 @@ class PairGradients:
         woff, bdx, cb, bs, br, bi, bj, psi = self._wall_args()
         v, kappa = fused.dfsph_update(
             nb.rows.offsets, self.dx, self.scales[0], nb.j, woff, bdx, bs, br, bi, bj, psi,
-            kappa, gain, r, rho, self._accel_rows, v_base, k, -p.mass, k / (rho0 * rho0),
-            h * h, poly6_coefficient(h), dt)
+            kappa, gain, r, rho, self._accel_rows, v_base, *self._update_constants(), dt)
         return v, kappa
+
+    def _update_constants(self) -> tuple[float, float, float, float, float]:
+        """The scalars of ``dfsph_update``: the spiky normalisation k (as in
+        pressure_acceleration), -m, k / rho0^2 (Adami's wall term), h^2 and the poly6
+        coefficient (the wall pressure's weights)."""
+        p = self.p
+        h, rho0 = p.support, p.rest_density
+        k = spiky_gradient_normalisation(p.spacing, h)
+        return k, -p.mass, k / (rho0 * rho0), h * h, poly6_coefficient(h)
+
+    def solve(self, gain: torch.Tensor, rho: torch.Tensor, accel: torch.Tensor,
+              v_start: torch.Tensor, v_base: torch.Tensor, dt: float, density: bool,
+              eta: float, check_from: int, max_iterations: int, diverging: float | None):
+        """A whole solve (:func:`solve_divergence`'s loop, or :func:`solve_density`'s with
+        ``density``) in one native call (``native_pairs.cpp``, ``dfsph_solve``: the loop with
+        the fused ``residual`` and ``update``, bit for bit); None where the loop runs here
+        (off the CPU, no build, or ``whole`` off: the tests' per-iteration reference).
+        Returns (v, kappa, iterations, first (mean, max) error, last (mean, max) error)."""
+        fused = self._fused(gain, rho, accel, v_start, v_base) if self.whole else None
+        if fused is None:
+            return None
+        nb = self.nb
+        woff, bdx, cb, bs, br, bi, bj, psi = self._wall_args()
+        v, kappa, iterations, f0, f1, e0, e1 = fused.dfsph_solve(
+            nb.rows.offsets, self.dx, self.cp, self.scales[0], nb.j, woff, bdx, cb, bs, br, bi,
+            bj, psi, gain, rho, axis_rows(accel), v_start, v_base, *self._update_constants(), dt,
+            self.p.rest_density, density, eta, check_from, max_iterations, diverging)
+        return v, kappa, iterations, (f0, f1), (e0, e1)
 
     def _wall_args(self):
         """(wall row offsets, offsets by axis, continuity factors, spiky scales, distances,
@@ -311,53 +316,6 @@ class DfsphParams(IterativeSolverParams):
                              "constant-density solver alone)")
     max_divergence_iterations: int = Field(50, ge=1, le=1000, description="divergence-free "
                                            "iterations at most")
-
-
-def solve_divergence(p: Particles, rho: torch.Tensor, grads: PairGradients, alpha: torch.Tensor,
-                     dt: float, eta_v: float, max_iterations: int, omega: float):
-    """The divergence-free solver (Bender & Koschier 2017, Alg. 2), relaxed projected
-    Jacobi: r = dt Drho/Dt(v), kappa_v <- max(kappa_v + omega alpha r / dt^2, 0),
-    v = v_n + dt a_p(kappa_v rho), until mean max(r, 0) / rho0 < eta_v.
-    Returns (v, iterations, error before, error after), errors as (mean, max) of
-    max(r, 0) / rho0."""
-    rho0 = p.rest_density
-    gain = omega * alpha / (dt * dt)
-    no_head = torch.zeros_like(p.x)          # Adami extrapolation of kappa_v, no gravity head
-    kappa_v = torch.zeros_like(rho)
-    v, k, best = p.v, 0, Best()
-    while True:
-        r = grads.residual(v, rho, dt, density=False)
-        err = compression_errors(r, rho0)
-        if best.read(err, v):
-            return best.state[0], k, best.first, best.err
-        if err[0] < eta_v or k >= max_iterations:
-            return v, k, best.first, err
-        v, kappa_v = grads.update(kappa_v, gain, r, rho, no_head, p.v, dt)
-        k += 1
-
-
-def solve_density(p: Particles, rho: torch.Tensor, grads: PairGradients, alpha: torch.Tensor,
-                  dt: float, v_base: torch.Tensor, a_np: torch.Tensor, eta: float,
-                  min_iterations: int, max_iterations: int, omega: float):
-    """The constant-density solver (Bender & Koschier 2017, Alg. 3, eq. 12), relaxed projected
-    Jacobi: r = rho + dt Drho/Dt(v*) - rho0, kappa <- max(kappa + omega alpha r / dt^2, 0),
-    v* = v_base + dt a_p(kappa rho) (Adami wall pressure with a_np), until
-    mean max(r, 0) / rho0 < eta after at least ``min_iterations``.
-    Returns (v*, kappa, iterations, (mean, max) error)."""
-    rho0 = p.rest_density
-    gain = omega * alpha / (dt * dt)
-    kappa = torch.zeros_like(rho)
-    v, k, best = v_base, 0, Best()
-    while True:
-        r = grads.residual(v, rho, dt, density=True)
-        if k >= min(min_iterations, max_iterations):   # read (a host sync) where it can stop
-            err = compression_errors(r, rho0)
-            if best.read(err, v, kappa):
-                return *best.state, k, best.err
-            if k >= max_iterations or err[0] < eta:
-                return v, kappa, k, err
-        v, kappa = grads.update(kappa, gain, r, rho, a_np, v_base, dt)
-        k += 1
 
 
 # a node's declaration (type, ports, params): the shape every node shares, boilerplate by design

@@ -15,7 +15,7 @@
 // pair's receiving particle is the row" (the body's index tensor is the sorted index itself).
 // At the end, DFSPH's Jacobi iteration fused (the residual; the kappa update with the pressure
 // acceleration and Adami's wall pressure), one call each in place of some thirty tensor
-// operations.
+// operations, and a whole solve of those iterations in one call (dfsph_solve).
 
 #include <torch/extension.h>
 #include <ATen/Parallel.h>
@@ -25,6 +25,9 @@
 #include <cstdint>
 #include <initializer_list>
 #include <limits>
+#include <optional>
+#include <tuple>
+#include <utility>
 #include <vector>
 
 namespace {
@@ -680,6 +683,73 @@ Tensor dfsph_alpha(Tensor off, Tensor dxt, Tensor r, Tensor cp, Tensor woff, Ten
   return out;
 }
 
+
+// (3, n) rows of an (n, 3) tensor, contiguous: the values of nodes.pairs.axis_rows (a copy).
+Tensor rows_of(const Tensor& v) {
+  TORCH_CHECK(v.device().is_cpu() && v.dim() == 2 && v.size(1) == 3,
+              "dfsph_solve: velocities must be (n, 3) CPU tensors");
+  const Tensor c = v.contiguous();
+  const int64_t n = c.size(0);
+  Tensor out = torch::empty({3, n}, c.options());
+  AT_DISPATCH_FLOATING_TYPES(c.scalar_type(), "rows_of", [&] {
+    const scalar_t* a = c.data_ptr<scalar_t>();
+    scalar_t* o = out.data_ptr<scalar_t>();
+    for (int64_t k = 0; k < n; ++k)
+      for (int q = 0; q < 3; ++q) o[q * n + k] = a[3 * k + q];
+  });
+  return out;
+}
+
+// (mean, max) of max(r, 0) / rho0: nodes.solvers.compression_errors, by the same ATen
+// operations (so the same values, read once each).
+std::pair<double, double> compression_errors(const Tensor& r, double rho0) {
+  if (r.numel() == 0) return {0.0, 0.0};
+  const Tensor e = r.clamp_min(0.0) / rho0;
+  return {e.mean().item<double>(), e.max().item<double>()};
+}
+
+// dfsph_solve: a whole relaxed Jacobi solve of nodes/dfsph_jacobi.py in one call, the loop of
+// solve_divergence (`density` false, `check_from` 0) or solve_density (`density` true,
+// `check_from` = min(min_iterations, max_iterations)) with dfsph_residual and dfsph_update for
+// its iterations: from v = v_start and kappa = 0, r = residual(v); from iteration `check_from`
+// on, the errors of r are read, the best iterate (the lowest mean) kept, and the solve stops
+// at that best iterate where the max exceeds `diverging` times the first max read
+// (dfsph_jacobi.Best; `diverging` None: never), or at the current one where the mean is under
+// `eta` or `max_iterations` are done; else (v, kappa) = update(kappa, gain, r, ...) from v_base.
+// Returns (v, kappa, iterations, first mean, first max, mean, max), bit for bit the loop's.
+std::tuple<Tensor, Tensor, int64_t, double, double, double, double> dfsph_solve(
+    Tensor off, Tensor dxt, Tensor cp, Tensor s, Tensor j, Tensor woff, Tensor bdxt, Tensor cb,
+    Tensor bs, Tensor br, Tensor bi, Tensor bj, Tensor psi, Tensor gain, Tensor rho, Tensor at,
+    Tensor v_start, Tensor v_base, double k_, double c_, double inv_, double hh_, double cw_,
+    double dt, double rho0, bool density, double eta, int64_t check_from,
+    int64_t max_iterations, std::optional<double> diverging) {
+  TORCH_CHECK(v_start.sizes() == v_base.sizes(), "dfsph_solve: v_start and v_base differ");
+  Tensor v = v_start, kappa = torch::zeros_like(rho), best_v, best_kappa;
+  double first[2] = {0, 0}, best[2] = {0, 0};
+  bool read = false;
+  for (int64_t k = 0;; ++k) {
+    const Tensor r = dfsph_residual(off, dxt, cp, j, woff, bdxt, cb, rows_of(v), rho, dt, rho0,
+                                    density);
+    if (k >= check_from) {
+      const auto err = compression_errors(r, rho0);
+      if (!read) first[0] = err.first, first[1] = err.second;
+      if (!read || err.first < best[0]) {
+        best[0] = err.first, best[1] = err.second;
+        best_v = v, best_kappa = kappa;
+      }
+      read = true;
+      if (diverging && !(err.second <= *diverging * first[1]))     // NaN too
+        return {best_v, best_kappa, k, first[0], first[1], best[0], best[1]};
+      if (k >= max_iterations || err.first < eta)
+        return {v, kappa, k, first[0], first[1], err.first, err.second};
+    }
+    auto next = dfsph_update(off, dxt, s, j, woff, bdxt, bs, br, bi, bj, psi, kappa, gain, r,
+                             rho, at, v_base, k_, c_, inv_, hh_, cw_, dt);
+    v = next[0];
+    kappa = next[1];
+  }
+}
+
 }  // namespace
 
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
@@ -700,4 +770,5 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("dfsph_residual", &dfsph_residual);
   m.def("dfsph_update", &dfsph_update);
   m.def("dfsph_alpha", &dfsph_alpha);
+  m.def("dfsph_solve", &dfsph_solve);
 }

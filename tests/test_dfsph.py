@@ -9,8 +9,9 @@ import pytest
 import torch
 
 from sphgraph.nodes.density import summation_density
-from sphgraph.nodes.dfsph import Best, DfsphSolver, PairGradients, density_rate, dfsph_alpha, \
-    prototype_denominator, solve_density, solve_divergence
+from sphgraph.nodes.dfsph import DfsphSolver, PairGradients, density_rate, dfsph_alpha, \
+    prototype_denominator
+from sphgraph.nodes.dfsph_jacobi import Best, solve_density, solve_divergence
 from sphgraph.nodes.solvers import density_errors
 from sphgraph.runtime.bench.common import GRAPHS, scene
 from sphgraph.runtime.session import prepare, run_graph
@@ -193,7 +194,7 @@ def test_relaxation_makes_the_jacobi_iteration_converge():
     _, _, k, (mean, _) = results[0.5]
     assert k < 30 and mean < 1e-4
     _, _, k, (mean, _) = results[1.0]
-    # it diverges: the guard (dfsph.Best) stops it long before max_iterations, at its best
+    # it diverges: the guard (dfsph_jacobi.Best) stops it long before max_iterations, at its best
     # iterate, still far over the tolerance (without the guard it ran 100 iterations and ended
     # worse than where it started)
     assert k < 60 and 1e-3 < mean < 0.0276

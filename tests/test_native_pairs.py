@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import math
 import warnings
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -27,6 +28,7 @@ import sphgraph.nodes.pairs as pairs
 from sphgraph.nodes.native_build import Extension
 from sphgraph.nodes.rows import Rows
 from sphgraph.nodes import density, dfsph, forces
+from sphgraph.nodes import dfsph_jacobi as jacobi
 from sphgraph.nodes.search import radius_pairs
 from tests.helpers import ctx
 from tests.test_performance_paths import advance, scene, search, wcsph_accel  # noqa: F401
@@ -307,9 +309,9 @@ def dfsph_solves(p, b, nb):
     grads = dfsph.PairGradients(p, nb, b)
     alpha = grads.alpha(rho)
     g = torch.tensor([0.0, -9.81, 0.0], dtype=p.x.dtype).expand(p.n, 3)
-    v, kv, _, _ = dfsph.solve_divergence(p, rho, grads, alpha, 2e-3, 1e-4, 20, 0.5)
-    v, kappa, k, err = dfsph.solve_density(p, rho, grads, alpha, 2e-3, v + 2e-3 * g, g,
-                                           1e-4, 2, 20, 0.5)
+    v, kv, _, _ = jacobi.solve_divergence(p, rho, grads, alpha, 2e-3, 1e-4, 20, 0.5)
+    v, kappa, k, err = jacobi.solve_density(p, rho, grads, alpha, 2e-3, v + 2e-3 * g, g,
+                                            1e-4, 2, 20, 0.5)
     return grads.density_rate(p.v), v, kappa, (kv, k, err)
 
 
@@ -332,7 +334,6 @@ def spy_fused(monkeypatch):
 
 def as_dtype(p, nb, b, dtype):
     """The particles, their neighbours and walls with every float tensor in ``dtype``."""
-    from dataclasses import replace
     p = replace(p, x=p.x.to(dtype), v=p.v.to(dtype))
     dxt, bdxt = nb.dx.t().to(dtype).contiguous(), nb.bdx.t().to(dtype).contiguous()
     nb = replace(nb, dx=dxt.t(), r=nb.r.to(dtype), bdx=bdxt.t(), br=nb.br.to(dtype))
@@ -390,11 +391,73 @@ def test_dfsph_native_matches_torch_on_the_dam_break(ext, scene, monkeypatch):  
     fused = spy_fused(monkeypatch)
     got = dfsph_solves(p, b, nb)
     assert {"continuity", "continuity_wall"} <= set(kernels)
-    assert {"dfsph_alpha", "dfsph_residual", "dfsph_update"} <= set(fused)  # alpha, iterations
+    assert {"dfsph_alpha", "dfsph_solve"} <= set(fused)     # alpha, each solve in one call
     assert want[0].abs().max() > 0 and want[3][0] + want[3][1] > 2   # it iterated
     for w, g in zip(want[:3], got[:3]):
         assert torch.equal(g, w)                   # the same arithmetic: bit for bit
     assert got[3] == want[3]                       # same iterations, same errors
+
+
+SOLVES = {   # (omega, eta, min_iterations, max_iterations, guard): how each solve stops
+    "tolerance": (0.5, 1e-4, 2, 40, True),
+    "min_iterations": (0.5, 0.5, 3, 40, True),  # eta met at once: the density solve reads from 3
+    "max_iterations": (0.5, 1e-9, 2, 3, True),
+    "first_read": (0.5, 1e-4, 5, 2, True),     # min_iterations over max: read at max alone
+    "diverging": (1.9, 1e-9, 1, 60, True),      # omega alpha A far over 2: the guard stops it
+    "unguarded": (1.9, 1e-9, 1, 8, False),      # the same, run on to max_iterations
+}
+
+
+@pytest.mark.parametrize("dtype", DTYPES)
+@pytest.mark.parametrize("walls", [True, False])
+@pytest.mark.parametrize("case", list(SOLVES))
+def test_whole_dfsph_solve_is_its_loop_bit_for_bit(ext, scene, monkeypatch, dtype, walls,  # noqa: F811
+                                                   case):
+    """PairGradients.solve (both solves, each one native call) against the Python loops of
+    nodes/dfsph_jacobi.py over the same fused iterations, on the jittered dam break with and
+    without walls, for every way a solve stops: the tolerance (the divergence solve at once,
+    the density solve after its first reads at min_iterations), max_iterations, min_iterations
+    over max_iterations, the divergence guard (at the best iterate) and the guard off."""
+    omega, eta, min_it, max_it, guard = SOLVES[case]
+    factor = jacobi.DIVERGING
+    if not guard:
+        monkeypatch.setattr(jacobi, "DIVERGING", None)
+    p, b = scene
+    nb = search(0.1).run(ctx(), p, b if walls else None)["neighbours"]
+    p, nb, b = as_dtype(p, nb, b if walls else None, dtype)
+    gen = torch.Generator().manual_seed(5)       # a divergent start for the divergence solve
+    p = replace(p, v=p.v + 0.3 * torch.randn(p.n, 3, generator=gen, dtype=dtype))
+    rho = density.summation_density(p, nb, b)
+    dt = 2e-3
+    g = torch.tensor([0.0, -9.81, 0.0], dtype=dtype).expand(p.n, 3).contiguous()
+    out = {}
+    for whole in (True, False):
+        calls = spy_fused(monkeypatch)
+        grads = dfsph.PairGradients(p, nb, b)
+        grads.whole = whole
+        alpha = grads.alpha(rho)
+        div = jacobi.solve_divergence(p, rho, grads, alpha, dt, eta, max_it, omega)
+        dens = jacobi.solve_density(p, rho, grads, alpha, dt, div[0] + dt * g, g, eta, min_it,
+                                    max_it, omega)
+        out[whole] = (div, dens)
+        assert ("dfsph_solve" in calls) == whole and ("dfsph_update" in calls) != whole
+    (dv, dd), (wv, wd) = out[True], out[False]
+    assert torch.equal(dv[0], wv[0]) and dv[1:] == wv[1:]           # v, k, errors before/after
+    assert torch.equal(dd[0], wd[0]) and torch.equal(dd[1], wd[1]) and dd[2:] == wd[2:]
+    # each case stops both solves as its name says (the divergence solve reads from k = 0)
+    kv, first, (mean_v, max_v) = dv[1], dv[2], dv[3]
+    k, (mean, mx) = dd[2], dd[3]
+    if case == "tolerance":
+        assert 2 <= k < max_it and mean < eta and kv < max_it and mean_v < eta
+    elif case == "min_iterations":
+        assert kv == 0 and k == min_it and mean < eta
+    elif case in ("max_iterations", "first_read"):
+        assert k == kv == max_it and mean > eta and mean_v > eta
+    elif case == "unguarded":     # the guard would have stopped it: the max grew over 8x
+        assert k == kv == max_it and not max_v <= factor * first[1]
+    else:                  # stopped by the guard, well before max_iterations, at its best
+        assert k < max_it and kv < max_it and mean > eta and math.isfinite(mx)
+        assert mean_v <= first[0] and bool(torch.isfinite(dd[0]).all())
 
 
 def test_native_off_never_calls_native(scene, monkeypatch):  # noqa: F811
@@ -555,7 +618,6 @@ def test_fused_dfsph_iteration_is_the_same_on_one_and_two_threads(ext, scene):  
 def test_fused_dfsph_with_walls_out_of_reach_runs_without_wall_terms(ext, scene):  # noqa: F811
     """A boundary whose samples no particle reaches: no wall pairs, so the fused calls take
     the no-wall path, as the composition does."""
-    from dataclasses import replace
     p, b = scene
     far = replace(b, x=b.x + 100.0, index=None)
     nb = search(0.1).run(ctx(), p, far)["neighbours"]
@@ -607,6 +669,22 @@ def test_fused_dfsph_kernels_check_their_arguments(ext, scene):  # noqa: F811
     with pytest.raises(RuntimeError, match="velocities"):
         ext.dfsph_residual(nb.rows.offsets, grads.dx, grads.cp, nb.j, woff, bdx, cb, vt[:, 1:],
                            rho, 1e-3, 1000.0, True)
+
+    def solve(**kw):       # the whole solve checks what its iterations' calls do not see
+        a = dict(off=nb.rows.offsets, dxt=grads.dx, cp=grads.cp, s=grads.scales[0], j=nb.j,
+                 woff=woff, bdxt=bdx, cb=cb, bs=bs, br=br, bi=bi, bj=bj, psi=psi, gain=k,
+                 rho=rho, at=at, v_start=p.v, v_base=p.v)
+        a.update(kw)
+        return ext.dfsph_solve(*a.values(), 1.0, -p.mass, 1e-6, p.support ** 2, 1.0, 1e-3,
+                               1000.0, True, 0.01, 2, 5, 8.0)
+
+    assert solve()[2] == 5              # consistent: runs (gain 0: on to max_iterations)
+    with pytest.raises(RuntimeError, match=r"velocities must be \(n, 3\)"):
+        solve(v_start=p.v[:, :2], v_base=p.v[:, :2])
+    with pytest.raises(RuntimeError, match="v_start and v_base differ"):
+        solve(v_start=p.v[1:])
+    with pytest.raises(RuntimeError, match="not as long as its offsets"):
+        solve(cp=grads.cp[:-1])
 
     def alpha(**kw):
         a = dict(off=nb.rows.offsets, dxt=grads.dx, r=nb.r, cp=grads.cp, woff=woff, bdxt=bdx,

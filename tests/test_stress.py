@@ -386,17 +386,18 @@ def test_dfsph_in_a_splash_at_the_wall_stays_bounded(graphs_dir, out):
 def test_with_the_former_alpha_floor_the_splash_runs_away(graphs_dir, out, monkeypatch):
     # the same case is the failure it guards against: with alpha's denominator floored at 1e-3
     # of the prototype's (as before), the first step already runs away (past max_speed, or Inf)
-    # when nothing else stops it; the guard against a diverging Jacobi iteration (dfsph.Best)
+    # when nothing else stops it; the guard against a diverging Jacobi iteration (dfsph_jacobi.Best)
     # catches it too, so that is off here until the last run
     import sphgraph.nodes.dfsph as dfsph
+    import sphgraph.nodes.dfsph_jacobi as jacobi
     monkeypatch.setattr(dfsph, "ALPHA_FLOOR", 1e-3)
-    guard = dfsph.DIVERGING
-    monkeypatch.setattr(dfsph, "DIVERGING", None)
+    guard = jacobi.DIVERGING
+    monkeypatch.setattr(jacobi, "DIVERGING", None)
     spec, reg, data = splash_graph(graphs_dir)
     o = run_case(spec, SPLASH_SETS, 0.02, out, registry=reg)
     assert not o.stable and o.error.step == 1
     assert "max_speed" in str(o.error) or "NaN or Inf" in str(o.error)
-    monkeypatch.setattr(dfsph, "DIVERGING", guard)        # the guard alone holds it
+    monkeypatch.setattr(jacobi, "DIVERGING", guard)       # the guard alone holds it
     spec, reg, data = splash_graph(graphs_dir)
     o = run_case(spec, SPLASH_SETS, 0.02, out / "guarded", registry=reg)
     assert o.stable, o.error
