@@ -215,21 +215,22 @@ class PairGradients:
         return k, -p.mass, k / (rho0 * rho0), h * h, poly6_coefficient(h)
 
     def solve(self, gain: torch.Tensor, rho: torch.Tensor, accel: torch.Tensor,
-              v_start: torch.Tensor, v_base: torch.Tensor, dt: float, density: bool,
-              eta: float, check_from: int, max_iterations: int, diverging: float | None):
+              v_base: torch.Tensor, dt: float, density: bool, eta: float, check_from: int,
+              max_iterations: int, diverging: float | None):
         """A whole solve (:func:`solve_divergence`'s loop, or :func:`solve_density`'s with
-        ``density``) in one native call (``native_pairs.cpp``, ``dfsph_solve``: the loop with
-        the fused ``residual`` and ``update``, bit for bit); None where the loop runs here
-        (off the CPU, no build, or ``whole`` off: the tests' per-iteration reference).
+        ``density``), starting from and updating around ``v_base``, in one native call
+        (``native_pairs.cpp``, ``dfsph_solve``: the loop with the fused ``residual`` and
+        ``update``, bit for bit); None where the loop runs here (off the CPU, no build, or
+        ``whole`` off: the tests' per-iteration reference).
         Returns (v, kappa, iterations, first (mean, max) error, last (mean, max) error)."""
-        fused = self._fused(gain, rho, accel, v_start, v_base) if self.whole else None
+        fused = self._fused(gain, rho, accel, v_base) if self.whole else None
         if fused is None:
             return None
         nb = self.nb
         woff, bdx, cb, bs, br, bi, bj, psi = self._wall_args()
         v, kappa, iterations, f0, f1, e0, e1 = fused.dfsph_solve(
             nb.rows.offsets, self.dx, self.cp, self.scales[0], nb.j, woff, bdx, cb, bs, br, bi,
-            bj, psi, gain, rho, axis_rows(accel), v_start, v_base, *self._update_constants(), dt,
+            bj, psi, gain, rho, axis_rows(accel), v_base, *self._update_constants(), dt,
             self.p.rest_density, density, eta, check_from, max_iterations, diverging)
         return v, kappa, iterations, (f0, f1), (e0, e1)
 

@@ -54,7 +54,7 @@ def solve_divergence(p: Particles, rho: torch.Tensor, grads: PairGradients, alph
     rho0 = p.rest_density
     gain = omega * alpha / (dt * dt)
     no_head = torch.zeros_like(p.x)          # Adami extrapolation of kappa_v, no gravity head
-    solved = grads.solve(gain, rho, no_head, p.v, p.v, dt, False, eta_v, 0, max_iterations,
+    solved = grads.solve(gain, rho, no_head, p.v, dt, False, eta_v, 0, max_iterations,
                          DIVERGING)
     if solved is not None:
         v, _, k, first, err = solved
@@ -82,7 +82,7 @@ def solve_density(p: Particles, rho: torch.Tensor, grads: PairGradients, alpha: 
     Returns (v*, kappa, iterations, (mean, max) error)."""
     rho0 = p.rest_density
     gain = omega * alpha / (dt * dt)
-    solved = grads.solve(gain, rho, a_np, v_base, v_base, dt, True, eta,
+    solved = grads.solve(gain, rho, a_np, v_base, dt, True, eta,
                          min(min_iterations, max_iterations), max_iterations, DIVERGING)
     if solved is not None:
         v, kappa, k, _, err = solved

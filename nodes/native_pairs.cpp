@@ -683,7 +683,6 @@ Tensor dfsph_alpha(Tensor off, Tensor dxt, Tensor r, Tensor cp, Tensor woff, Ten
   return out;
 }
 
-
 // (3, n) rows of an (n, 3) tensor, contiguous: the values of nodes.pairs.axis_rows (a copy).
 Tensor rows_of(const Tensor& v) {
   TORCH_CHECK(v.device().is_cpu() && v.dim() == 2 && v.size(1) == 3,
@@ -711,7 +710,7 @@ std::pair<double, double> compression_errors(const Tensor& r, double rho0) {
 // dfsph_solve: a whole relaxed Jacobi solve of nodes/dfsph_jacobi.py in one call, the loop of
 // solve_divergence (`density` false, `check_from` 0) or solve_density (`density` true,
 // `check_from` = min(min_iterations, max_iterations)) with dfsph_residual and dfsph_update for
-// its iterations: from v = v_start and kappa = 0, r = residual(v); from iteration `check_from`
+// its iterations: from v = v_base and kappa = 0, r = residual(v); from iteration `check_from`
 // on, the errors of r are read, the best iterate (the lowest mean) kept, and the solve stops
 // at that best iterate where the max exceeds `diverging` times the first max read
 // (dfsph_jacobi.Best; `diverging` None: never), or at the current one where the mean is under
@@ -720,11 +719,10 @@ std::pair<double, double> compression_errors(const Tensor& r, double rho0) {
 std::tuple<Tensor, Tensor, int64_t, double, double, double, double> dfsph_solve(
     Tensor off, Tensor dxt, Tensor cp, Tensor s, Tensor j, Tensor woff, Tensor bdxt, Tensor cb,
     Tensor bs, Tensor br, Tensor bi, Tensor bj, Tensor psi, Tensor gain, Tensor rho, Tensor at,
-    Tensor v_start, Tensor v_base, double k_, double c_, double inv_, double hh_, double cw_,
-    double dt, double rho0, bool density, double eta, int64_t check_from,
-    int64_t max_iterations, std::optional<double> diverging) {
-  TORCH_CHECK(v_start.sizes() == v_base.sizes(), "dfsph_solve: v_start and v_base differ");
-  Tensor v = v_start, kappa = torch::zeros_like(rho), best_v, best_kappa;
+    Tensor v_base, double k_, double c_, double inv_, double hh_, double cw_, double dt,
+    double rho0, bool density, double eta, int64_t check_from, int64_t max_iterations,
+    std::optional<double> diverging) {
+  Tensor v = v_base, kappa = torch::zeros_like(rho), best_v, best_kappa;
   double first[2] = {0, 0}, best[2] = {0, 0};
   bool read = false;
   for (int64_t k = 0;; ++k) {

@@ -673,16 +673,16 @@ def test_fused_dfsph_kernels_check_their_arguments(ext, scene):  # noqa: F811
     def solve(**kw):       # the whole solve checks what its iterations' calls do not see
         a = dict(off=nb.rows.offsets, dxt=grads.dx, cp=grads.cp, s=grads.scales[0], j=nb.j,
                  woff=woff, bdxt=bdx, cb=cb, bs=bs, br=br, bi=bi, bj=bj, psi=psi, gain=k,
-                 rho=rho, at=at, v_start=p.v, v_base=p.v)
+                 rho=rho, at=at, v_base=p.v)
         a.update(kw)
         return ext.dfsph_solve(*a.values(), 1.0, -p.mass, 1e-6, p.support ** 2, 1.0, 1e-3,
                                1000.0, True, 0.01, 2, 5, 8.0)
 
     assert solve()[2] == 5              # consistent: runs (gain 0: on to max_iterations)
     with pytest.raises(RuntimeError, match=r"velocities must be \(n, 3\)"):
-        solve(v_start=p.v[:, :2], v_base=p.v[:, :2])
-    with pytest.raises(RuntimeError, match="v_start and v_base differ"):
-        solve(v_start=p.v[1:])
+        solve(v_base=p.v[:, :2])
+    with pytest.raises(RuntimeError, match="velocities"):
+        solve(v_base=p.v[1:])
     with pytest.raises(RuntimeError, match="not as long as its offsets"):
         solve(cp=grads.cp[:-1])
 
