@@ -118,10 +118,8 @@ def to_particles(p, dev):
 
 def to(p, b, dev):
     from dataclasses import replace
-    from sphgraph.nodes.search import build_index
-    xb = b.x.to(dev)
-    return to_particles(p, dev), replace(b, x=xb, psi=b.psi.to(dev),
-                                         index=build_index(xb, p.support))
+    # a new Boundary: its cell index (Boundary.index) is built for dev at its first use
+    return to_particles(p, dev), replace(b, x=b.x.to(dev), psi=b.psi.to(dev))
 
 
 def rel_err(a, b) -> float:

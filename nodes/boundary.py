@@ -25,7 +25,6 @@ from sphgraph.nodes import meshes
 from sphgraph.nodes.emitters import lattice_mass, mesh_lattice
 from sphgraph.nodes.errors import NodeError
 from sphgraph.nodes.meshes import MeshParams
-from sphgraph.nodes.search import build_index
 from sphgraph.nodes.sizes import BoundarySize, Part, check_resolution
 from sphgraph.nodes.solids import BoxContainer, BoxSolid, GridSolid, Solid
 from sphgraph.nodes.types import BOUNDARY, PARTICLES, Boundary, Particles, Vec3
@@ -124,13 +123,8 @@ class BoxTank(Node):
                 k = int(out.nonzero()[0])
                 raise NodeError(self.id, f"{int(out.sum())} fluid particles start outside the "
                                 f"tank (first at {x[k].tolist()})", "lo")
-        # the walls never move: bin them once, query them every step
-        try:
-            index = build_index(xb, particles.support)
-        except ValueError as e:  # walls the search cannot bin (coordinates too large)
-            raise NodeError(self.id, str(e), "hi") from None
         return {"boundary": Boundary(x=xb, psi=psi, lo=tuple(params.lo), hi=tuple(params.hi),
-                                     index=index, solids=(solid,),
+                                     support=particles.support, solids=(solid,),
                                      psi_no_slip=psi if params.no_slip else None)}
 
 
@@ -193,8 +187,7 @@ def add_solid(node_id: str, boundary: Boundary, particles: Particles, samples: t
         old = torch.zeros_like(boundary.psi) if friction is None else friction
         friction = torch.cat([old, psi if no_slip else torch.zeros_like(psi)])
     return replace(boundary, x=x_all, psi=torch.cat([boundary.psi, psi]),
-                   index=build_index(x_all, particles.support),
-                   solids=boundary.solids + (solid,), psi_no_slip=friction)
+                   support=particles.support, solids=boundary.solids + (solid,), psi_no_slip=friction)
 
 
 # the tank's fields again only for the obstacle's own descriptions (the schema and the studio

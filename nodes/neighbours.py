@@ -215,7 +215,7 @@ class NeighbourSearch(Node):
     def _wall_index(boundary: Boundary, radius: float, last: NeighbourList | None):
         """The boundary's own index when its radius is the one searched, else the last list's
         (the walls never move) or one built now."""
-        if boundary.index is not None and boundary.index.radius == radius:
+        if boundary.support == radius:
             return boundary.index
         if last is not None and last.boundary is boundary and last.walls is not None \
                 and last.walls.radius == radius:

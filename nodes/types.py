@@ -82,10 +82,21 @@ class Boundary:
     psi: torch.Tensor        # (M,) float32 [kg]
     lo: tuple[float, float, float]
     hi: tuple[float, float, float]
-    index: Any = None        # nodes.search.CellIndex of x for the kernel support, built once
+    support: float | None = None   # the kernel support the walls are searched at (``index``)
     solids: tuple = ()       # nodes.solids.Solid, in the order the integrator applies them
     psi_no_slip: Any = None  # (M,) float32: psi of the samples of no-slip walls, 0 on free-slip
                              # ones; None: free slip everywhere
+
+    @cached_property
+    def index(self):
+        """The cell-list index of x for ``support`` (nodes.search.CellIndex; None without a
+        support), built at its first use and kept: the walls never move. Only the cell-list
+        search asks for it (it queries the walls every step); the native search keeps its own
+        sorted walls, so a CPU run never pays for this one (5-11 ms a preview otherwise)."""
+        if self.support is None:
+            return None
+        from sphgraph.nodes.search import build_index
+        return build_index(self.x, self.support)
 
     @cached_property
     def axes(self) -> torch.Tensor:

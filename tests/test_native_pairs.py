@@ -619,7 +619,7 @@ def test_fused_dfsph_with_walls_out_of_reach_runs_without_wall_terms(ext, scene)
     """A boundary whose samples no particle reaches: no wall pairs, so the fused calls take
     the no-wall path, as the composition does."""
     p, b = scene
-    far = replace(b, x=b.x + 100.0, index=None)
+    far = replace(b, x=b.x + 100.0)
     nb = search(0.1).run(ctx(), p, far)["neighbours"]
     assert nb.bi.numel() == 0
     rho = density.summation_density(p, nb, far)

@@ -9,6 +9,7 @@ import torch
 from sphgraph.nodes.boundary import BoxObstacle, box_solid_samples
 from sphgraph.nodes.density import summation_density
 from sphgraph.nodes.errors import NodeError
+from sphgraph.nodes.neighbours import NeighbourSearch
 from sphgraph.nodes.solids import BoxContainer, BoxSolid
 from tests.helpers import ctx, fluid_box, neighbours, tank
 
@@ -176,3 +177,25 @@ def test_the_container_clamps_as_the_tank_always_did():
     assert vo.tolist() == [[0.0, 1.0, 0.0], [2.0, 1.0, -1.0]]
     assert math.isclose(float(box.signed_distance(torch.tensor([[0.2, 0.5, 0.5]]))), 0.2,
                         rel_tol=1e-6)
+
+
+def test_the_walls_cell_index_is_built_only_for_the_search_that_queries_it():
+    """The tank and its obstacles leave the walls' cell index unbuilt: the native search keeps
+    its own sorted walls and never asks for it; the cell-list search within the kernel support
+    builds it at its first query, keeps it, and finds the native search's pairs."""
+    p = fluid_box((0.0, 0.0, 0.0), (0.1, 0.05, 0.09), S)
+    b = obstacle(tank(p, (0, 0, 0), (0.3, 0.2, 0.1)), p, (0.15, 0.0, 0.0), (0.2, 0.05, 0.1))
+    assert "index" not in vars(b) and b.support == p.support
+
+    def search(backend):
+        node = NeighbourSearch("nb", NeighbourSearch.Params(backend=backend, skin=0.0))
+        return node.run(ctx(), p, b)["neighbours"]
+
+    native = search("native")
+    assert "index" not in vars(b) and native.bi.numel() > 0
+    cells = search("cell_list")
+    index = vars(b).get("index")
+    assert index is not None and index.radius == p.support and index.num_sources == b.x.shape[0]
+    assert torch.equal(native.bi, cells.bi) and torch.equal(native.bj, cells.bj)
+    search("cell_list")
+    assert b.index is index
