@@ -18,11 +18,20 @@ ROOT = Path(__file__).resolve().parent.parent
 @pytest.fixture(scope="module")
 def wheel(tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("wheel")
-    subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation",
-                    "-q", "-w", str(out), str(ROOT)], check=True, capture_output=True,
-                   cwd=out)
+    build = subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps",
+                            "--no-build-isolation", "-w", str(out), str(ROOT)], check=True,
+                           capture_output=True, text=True, cwd=out)
+    (out / "build.log").write_text(build.stdout + build.stderr)
     (whl,) = out.glob("sphgraph-*.whl")
     return whl
+
+
+def test_wheel_builds_without_setuptools_package_warnings(wheel):
+    """Every folder that ships files is in the packages list (the data folders too), so the
+    build says nothing of packages 'absent from the packages configuration'."""
+    log = (wheel.parent / "build.log").read_text()
+    assert "Successfully built sphgraph" in log
+    assert "absent from the `packages` configuration" not in log, log
 
 
 def test_wheel_holds_one_namespace_and_the_graphs(wheel):
@@ -35,7 +44,8 @@ def test_wheel_holds_one_namespace_and_the_graphs(wheel):
                  "sphgraph/nodes/control/guide_solve.h", "sphgraph/nodes/control/guide_common.h",
                  "sphgraph/runtime/cli.py", "sphgraph/runtime/sweep/task.py",
                  "sphgraph/graphs/dam_break.json",
-                 "sphgraph/graphs/splash_preview.json", "sphgraph/graphs/meshes/bunny.ply"):
+                 "sphgraph/graphs/splash_preview.json", "sphgraph/graphs/meshes/bunny.ply",
+                 "sphgraph/runtime/data/spheric_test2_water_heights.csv"):
         assert must in names, must
 
 
