@@ -187,7 +187,8 @@ def add_solid(node_id: str, boundary: Boundary, particles: Particles, samples: t
         old = torch.zeros_like(boundary.psi) if friction is None else friction
         friction = torch.cat([old, psi if no_slip else torch.zeros_like(psi)])
     return replace(boundary, x=x_all, psi=torch.cat([boundary.psi, psi]),
-                   support=particles.support, solids=boundary.solids + (solid,), psi_no_slip=friction)
+                   support=particles.support, solids=boundary.solids + (solid,),
+                   psi_no_slip=friction)
 
 
 # the tank's fields again only for the obstacle's own descriptions (the schema and the studio

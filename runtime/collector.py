@@ -19,7 +19,10 @@ freeze would cost what the freeze saves: 0.17 s).
 
 The freeze is process-wide, so it is taken on the main thread only: a run started on another
 thread (the studio's first frame) leaves the collector alone, and no run unfreezes another's.
-``SPHGRAPH_GC_FREEZE=0`` leaves the collector as it is.
+In a process that is frozen already (a studio job forked from its warm launcher, which froze
+its imports, ``runtime/studio/warm_start.py``; or a caller's own freeze) the run's set-up is
+frozen on top, and left frozen at the end: the collector can only unfreeze everything, which
+is not the run's to undo. ``SPHGRAPH_GC_FREEZE=0`` leaves the collector as it is.
 """
 from __future__ import annotations
 
@@ -33,16 +36,17 @@ from typing import Iterator
 @contextlib.contextmanager
 def frozen_heap() -> Iterator[None]:
     """Freeze the objects alive now out of the collector's passes until the block ends (module
-    docstring). Off the main thread, with the collector disabled, or inside another freeze,
-    it does nothing."""
+    docstring); where something was frozen before, the block's end leaves it all frozen. Off
+    the main thread or with the collector disabled it does nothing."""
     if os.environ.get("SPHGRAPH_GC_FREEZE", "1") == "0" or not gc.isenabled() \
-            or gc.get_freeze_count() > 0 \
             or threading.current_thread() is not threading.main_thread():
         yield
         return
+    frozen_before = gc.get_freeze_count() > 0
     gc.collect(1)
     gc.freeze()
     try:
         yield
     finally:
-        gc.unfreeze()
+        if not frozen_before:
+            gc.unfreeze()

@@ -124,6 +124,7 @@ class Cycle(Node):
         a.other, b.other = b, a
         self.rings = [*getattr(self, "rings", []), weakref.ref(a)]
         self.frozen = [*getattr(self, "frozen", []), (ctx.phase, gc.get_freeze_count() > 0)]
+        self.counts = [*getattr(self, "counts", []), gc.get_freeze_count()]
         return {}
 
 
@@ -155,3 +156,20 @@ def test_the_step_loop_freezes_what_lives_before_it_and_still_collects_its_garba
     worker.start()
     worker.join()
     assert seen["ring"].frozen == [("step", False)] * 4 + [("observe", False)]
+
+
+def test_a_run_in_a_frozen_process_freezes_its_set_up_on_top_and_leaves_it_frozen():
+    """A process frozen before the run (a studio job forked from its warm launcher): the
+    run's set-up objects are frozen too during its steps (not scanned by full passes), and the
+    end leaves everything frozen, since the collector cannot unfreeze only the run's part."""
+    import gc
+    gc.collect()
+    gc.freeze()
+    try:
+        before = gc.get_freeze_count()
+        ring = _cycle_run()
+        assert all(c > before for c in ring.counts[:4])      # the set-up joined the freeze
+        assert ring.freed == [True] * 5                      # the steps' garbage still goes
+        assert gc.get_freeze_count() > 0                     # and nothing was unfrozen
+    finally:
+        gc.unfreeze()

@@ -31,7 +31,7 @@ def cmd_studio(args) -> int:
     opened = open_target(args.target, args.workdir)
     try:
         studio = Studio(opened, host=args.host, port=args.port, device=args.device,
-                        autorun=not args.no_run)
+                        autorun=not args.no_run, warm_start=not args.cold_start)
     except OSError as e:
         raise CommandError(f"studio: cannot serve on {args.host}:{args.port} ({e})") from None
     print(f"sphgraph studio: {opened.graph.name} at {studio.url}  (workspace "
@@ -56,4 +56,8 @@ def add_parser(sub) -> None:
                    "auto")
     p.add_argument("--no-run", action="store_true", help="do not start the preview run when "
                    "a graph without a preview run is opened")
+    p.add_argument("--cold-start", action="store_true", help="start every run as a fresh "
+                   "process instead of forking it from the warm launcher (each then imports "
+                   "torch again, about 2 s; for sphgraph's own code edited while the studio "
+                   "runs)")
     p.set_defaults(func=cmd_studio)

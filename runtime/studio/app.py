@@ -40,14 +40,14 @@ DEFAULT_SPACING = 0.01
 
 class Studio:
     def __init__(self, opened: Opened, host: str = "127.0.0.1", port: int = 8080,
-                 device: str = "cpu", autorun: bool = False):
+                 device: str = "cpu", autorun: bool = False, warm_start: bool = True):
         self.opened = opened
         self.graph: GraphFile = opened.graph.model_copy(deep=True)
         self.graph_path = opened.graph_path
         self.workspace = Path(opened.workspace)
         self.device = device
-        self.jobs = Jobs()
         self.server = viser.ViserServer(host=host, port=port, verbose=False)
+        self.jobs = Jobs(warm=warm_start)   # after the server: a taken port starts nothing
         self.server.gui.configure_theme(dark_mode=True, control_width="large",
                                         show_share_button=False)
         self.server.gui.set_panel_label(f"sphgraph studio: {self.graph.name}")
@@ -279,7 +279,7 @@ class Studio:
     def close(self) -> None:
         """Stop every job, the playback thread and the server (idempotent)."""
         self._stop.set()
-        self.jobs.stop_all()
+        self.jobs.close()
         if self._thread.is_alive() and threading.current_thread() is not self._thread:
             self._thread.join(5.0)
         try:

@@ -1,7 +1,9 @@
 """Background jobs of the studio: real ``sphgraph run`` (and ``sphgraph compare``) processes.
 
 A :class:`Job` starts ``python -m sphgraph.runtime.cli ARGS`` as a child process in its own
-session (a Ctrl-C in the studio's terminal does not reach it; the studio stops it). Runs get
+session (a Ctrl-C in the studio's terminal does not reach it; the studio stops it): forked
+from the studio's warm launcher where it can (``studio/warm_start.py``: the same command,
+without importing torch again), else started fresh. Runs get
 ``--control-stdin`` (``runtime/run_control.py``), so the job can pause, step and resume
 between solver steps, and report progress on standard output (``@progress t=...``); the run's
 MCAP file grows as it goes and the studio plays it while it is written. What "step" means:
@@ -10,7 +12,8 @@ pause with the file written out; a solver step is never cut in half.
 
 Stopping sends ``stop`` (the run finishes its MCAP file properly and exits 130), then SIGINT,
 then SIGKILL, each after a grace period; :meth:`Jobs.stop_all` does that for every job, and
-the studio calls it when it shuts down, so no process outlives it.
+the studio calls :meth:`Jobs.close` (that, then the launcher) when it shuts down, so no process
+outlives it.
 """
 from __future__ import annotations
 
@@ -24,6 +27,8 @@ import time
 from collections import deque
 from pathlib import Path
 from typing import Callable, Sequence
+
+from sphgraph.runtime.studio.warm_start import WarmLauncher, WarmProcess
 
 __all__ = ["Job", "Jobs"]
 
@@ -49,16 +54,22 @@ class Job:
         self.error: str | None = None
         self.started = self.ended = None
         self._on_change = on_change
-        self._proc: subprocess.Popen | None = None
+        self._proc: subprocess.Popen | WarmProcess | None = None
+        self.warm = False        # whether the process was forked from the warm launcher
         self._lock = threading.Lock()
         self._reader: threading.Thread | None = None
 
     # -- life cycle --------------------------------------------------------------------------
-    def start(self) -> "Job":
+    def start(self, launcher: WarmLauncher | None = None) -> "Job":
+        """Start the process: forked from ``launcher`` where it can (a warm start,
+        ``studio/warm_start.py``), else a fresh ``python -m sphgraph.runtime.cli``."""
         env = dict(os.environ, PYTHONUNBUFFERED="1")
-        self._proc = subprocess.Popen(
-            self.argv, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-            text=True, bufsize=1, env=env, start_new_session=True)
+        self._proc = None if launcher is None else launcher.spawn(self.args, env)
+        self.warm = self._proc is not None
+        if self._proc is None:
+            self._proc = subprocess.Popen(
+                self.argv, stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                stderr=subprocess.STDOUT, text=True, bufsize=1, env=env, start_new_session=True)
         self.started = time.time()
         self.state = "running"
         self._reader = threading.Thread(target=self._read, name=f"job-{self.name}", daemon=True)
@@ -189,7 +200,7 @@ class Job:
         return text
 
 
-def _signal(proc: subprocess.Popen, sig: int) -> None:
+def _signal(proc: subprocess.Popen | WarmProcess, sig: int) -> None:
     try:
         os.killpg(proc.pid, sig)   # its own session: the run and anything it started
     except (ProcessLookupError, PermissionError):
@@ -197,11 +208,15 @@ def _signal(proc: subprocess.Popen, sig: int) -> None:
 
 
 class Jobs:
-    """The studio's jobs by name; starting a job of a name stops the one before it."""
+    """The studio's jobs by name; starting a job of a name stops the one before it. With
+    ``warm`` the jobs are forked from a :class:`WarmLauncher` started now (each then starts in
+    milliseconds instead of importing torch again; until it is ready, or where it cannot
+    serve a job, jobs start cold); :meth:`close` ends it."""
 
-    def __init__(self):
+    def __init__(self, warm: bool = False):
         self._jobs: dict[str, Job] = {}
         self._lock = threading.Lock()
+        self.launcher = WarmLauncher.start() if warm else None
 
     def start(self, job: Job) -> Job:
         old = self.get(job.name)
@@ -209,7 +224,7 @@ class Jobs:
             old.stop(grace=1.0)
         with self._lock:
             self._jobs[job.name] = job
-        return job.start()
+        return job.start(self.launcher)
 
     def get(self, name: str) -> Job | None:
         with self._lock:
@@ -225,3 +240,10 @@ class Jobs:
     def stop_all(self) -> None:
         for job in self.all():
             job.stop()
+
+    def close(self) -> None:
+        """Stop every job, then the warm launcher (idempotent)."""
+        self.stop_all()
+        if self.launcher is not None:
+            self.launcher.close()
+            self.launcher = None

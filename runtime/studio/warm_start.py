@@ -1,0 +1,400 @@
+"""Warm starts for the studio's jobs: ``sphgraph`` commands forked from a launcher process that
+has already imported torch and sphgraph.
+
+A cold ``python -m sphgraph.runtime.cli run ...`` spends most of a short run before its first
+step: importing torch alone takes about 1.6 s on the 2-core VM, where the splash preview's whole
+simulation takes 0.3 s (docs/benchmarks.md). The studio re-runs the preview after every tweak,
+so it starts one :class:`WarmLauncher` at start-up: a child process that imports what a run
+needs (:data:`PRELOAD`) and then only waits. Each job is then forked from it: the fork has
+everything imported and nothing else done, so every job starts from the same state, as a fresh
+process would, and in milliseconds.
+
+The fork is a real process in its own session, with the job's own pipes as its standard input,
+output and error (passed over a Unix socket, ``SCM_RIGHTS``), so the studio pauses, steps and
+stops it exactly as a cold one (its ``--control-stdin`` protocol, then signals to its process
+group). The launcher reaps it and sends its exit code back. What stays cold:
+
+* a job whose working directory, or any environment variable that a library reads once as it
+  loads (:data:`READ_AT_LOAD`: OpenMP's ``OMP_NUM_THREADS``, torch's, CUDA's, the loader's,
+  Python's own), differs from the launcher's: in the fork it would not apply. The rest of a
+  job's environment is its own (set in the fork before the command runs; sphgraph reads its
+  ``SPHGRAPH_*`` switches when it uses them);
+* every job until the launcher is ready (its own imports, about 2 s), and after it has gone;
+* platforms without ``fork`` or ``socket.send_fds`` (the launcher is then never started).
+
+The launcher runs no torch operation, so no OpenMP or CUDA state exists to be forked; code
+edited on disk while the studio runs reaches a job only after the studio restarts (as for the
+studio itself).
+"""
+from __future__ import annotations
+
+import gc
+import json
+import os
+import select
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from typing import Sequence
+
+__all__ = ["WarmLauncher", "WarmProcess", "PRELOAD"]
+
+# what the launcher imports before it serves: the CLI with every command's module (its parser
+# imports them), the node registry and torch under them
+PRELOAD = ("torch", "sphgraph.runtime.cli", "sphgraph.runtime.session")
+# environment variables read when a library loads (in the launcher), not when it is used
+READ_AT_LOAD = ("OMP_", "GOMP_", "KMP_", "MKL_", "OPENBLAS_", "TORCH_", "PYTORCH_", "CUDA_",
+                "NVIDIA_", "TRITON_", "LD_", "MALLOC_", "GLIBC_", "PYTHON")
+READY_TIMEOUT_S = 120.0
+SPAWN_TIMEOUT_S = 30.0
+_MAX_MESSAGE = 1 << 20
+
+
+def supported() -> bool:
+    return hasattr(os, "fork") and hasattr(socket, "send_fds") and hasattr(socket, "AF_UNIX")
+
+
+class WarmProcess:
+    """A job forked by the launcher: the part of ``subprocess.Popen``'s interface that
+    ``studio.jobs.Job`` uses (``pid``, ``stdin``, ``stdout``, ``poll``, ``wait``,
+    ``returncode``)."""
+
+    def __init__(self, pid: int, stdin, stdout, args: Sequence[str]):
+        self.pid, self.stdin, self.stdout, self.args = pid, stdin, stdout, list(args)
+        self.returncode: int | None = None
+        self._done = threading.Event()
+
+    def _exited(self, code: int) -> None:
+        self.returncode = code
+        self._done.set()
+
+    def poll(self) -> int | None:
+        return self.returncode
+
+    def wait(self, timeout: float | None = None) -> int:
+        if not self._done.wait(timeout):
+            raise subprocess.TimeoutExpired(self.args, timeout)
+        return self.returncode
+
+
+class WarmLauncher:
+    """The launcher process and the studio's end of its socket. :meth:`spawn` forks a job from
+    it, or returns None where the job must start cold (not ready yet, gone, or another
+    environment); :meth:`close` ends the launcher (its jobs keep running: the studio stops them
+    as it stops any job)."""
+
+    def __init__(self):
+        self._lock = threading.Lock()          # one request at a time on the socket
+        self._children: dict[int, WarmProcess] = {}
+        self._early: dict[int, int] = {}       # exit codes that came before their spawn ended
+        self._replies: dict[int, dict] = {}    # spawn replies by request id
+        self._requests = 0
+        self._reply = threading.Condition()
+        self._ready = threading.Event()
+        self._gone = threading.Event()
+        self.env = dict(os.environ, PYTHONUNBUFFERED="1")
+        self.cwd = os.getcwd()
+        ours, theirs = socket.socketpair(socket.AF_UNIX, socket.SOCK_SEQPACKET)
+        self._sock = ours
+        self._proc = subprocess.Popen(
+            [sys.executable, "-m", "sphgraph.runtime.studio.warm_start", str(theirs.fileno())],
+            pass_fds=(theirs.fileno(),), stdin=subprocess.DEVNULL, env=self.env, cwd=self.cwd,
+            start_new_session=True)
+        theirs.close()
+        self._reader = threading.Thread(target=self._read, name="warm-launcher", daemon=True)
+        self._reader.start()
+
+    @classmethod
+    def start(cls) -> "WarmLauncher | None":
+        """A launcher getting ready in the background, or None where warm starts cannot work
+        (no fork or fd passing on this platform, or the process cannot start)."""
+        if not supported():
+            return None
+        try:
+            return cls()
+        except OSError:
+            return None
+
+    @property
+    def ready(self) -> bool:
+        return self._ready.is_set() and not self._gone.is_set()
+
+    def wait_ready(self, timeout: float = READY_TIMEOUT_S) -> bool:
+        end = time.monotonic() + timeout
+        while time.monotonic() < end and not self._gone.is_set():
+            if self._ready.wait(0.05):
+                return not self._gone.is_set()
+        return self.ready
+
+    def spawn(self, args: Sequence[str], env: dict | None = None,
+              cwd: str | None = None) -> WarmProcess | None:
+        """``python -m sphgraph.runtime.cli ARGS`` forked from the launcher, its stdin a pipe
+        and its stdout and stderr one pipe (text, line-buffered: as the studio's Popen); None
+        where it must start cold."""
+        env = self.env if env is None else env
+        if not self.ready or _at_load(env) != _at_load(self.env) \
+                or (cwd or os.getcwd()) != self.cwd:
+            return None
+        in_r, in_w = os.pipe()
+        out_r, out_w = os.pipe()
+        try:
+            with self._lock:
+                self._requests += 1
+                rid = self._requests
+                request = json.dumps({"id": rid, "args": list(args), "env": env}).encode()
+                socket.send_fds(self._sock, [request], [in_r, out_w, out_w])
+                reply = self._reply_to(rid)
+        except OSError:
+            reply = None
+        finally:
+            os.close(in_r)
+            os.close(out_w)
+        if reply is None or "pid" not in reply:
+            os.close(in_w)
+            os.close(out_r)
+            if reply is None:       # no answer: a fork may exist, so no further requests
+                self.close()
+            return None
+        proc = WarmProcess(reply["pid"], open(in_w, "w", buffering=1),
+                           open(out_r, "r", buffering=1), args)
+        with self._reply:
+            code = self._early.pop(proc.pid, None)
+            if code is None:
+                self._children[proc.pid] = proc
+            orphan = code is None and self._gone.is_set()   # the reader has swept already
+            if orphan:
+                self._children.pop(proc.pid)
+        if code is not None:
+            proc._exited(code)
+        elif orphan:
+            threading.Thread(target=_wait_for_pid, args=(proc,), daemon=True).start()
+        return proc
+
+    def _reply_to(self, rid: int, timeout: float = SPAWN_TIMEOUT_S) -> dict | None:
+        """The launcher's answer to request ``rid``: the fork's pid (it has its own session
+        by then) or an error; None if the launcher went or did not answer in time."""
+        with self._reply:
+            end = time.monotonic() + timeout
+            while rid not in self._replies:
+                left = end - time.monotonic()
+                if left <= 0 or self._gone.is_set():
+                    return None
+                self._reply.wait(left)
+            return self._replies.pop(rid)
+
+    def _read(self) -> None:
+        """Messages from the launcher: ready, a fork's pid (the reply to a spawn), a child's
+        exit code. At its end (the launcher gone) every child still running is waited for by
+        its pid, its exit code then unknown (-1)."""
+        try:
+            while True:
+                data = self._sock.recv(_MAX_MESSAGE)
+                if not data:
+                    break
+                msg = json.loads(data)
+                if msg.get("ready"):
+                    self._ready.set()
+                elif "exit" in msg:
+                    with self._reply:
+                        proc = self._children.pop(msg["exit"], None)
+                        if proc is None:        # exited before spawn() registered it
+                            self._early[msg["exit"]] = msg["code"]
+                    if proc is not None:
+                        proc._exited(msg["code"])
+                else:
+                    with self._reply:
+                        self._replies[msg["id"]] = msg
+                        self._reply.notify_all()
+        except (OSError, ValueError, KeyError, TypeError):
+            pass
+        self._gone.set()
+        with self._reply:
+            self._reply.notify_all()
+            orphans = list(self._children.values())
+            self._children.clear()
+        for proc in orphans:
+            threading.Thread(target=_wait_for_pid, args=(proc,), daemon=True).start()
+
+    def close(self) -> None:
+        """End the launcher (idempotent); jobs it forked are not touched."""
+        try:
+            self._sock.shutdown(socket.SHUT_RDWR)
+        except OSError:
+            pass
+        try:
+            self._proc.terminate()
+            self._proc.wait(5.0)
+        except (OSError, subprocess.TimeoutExpired):
+            self._proc.kill()
+            self._proc.wait()
+        self._sock.close()
+
+
+def _at_load(env: dict) -> dict:
+    return {k: v for k, v in env.items() if k.startswith(READ_AT_LOAD)}
+
+
+def _wait_for_pid(proc: WarmProcess) -> None:
+    """Wait until a job whose launcher has gone has exited: its process is gone, or a zombie
+    that nobody reaps (an orphan where the container's first process is not an init)."""
+    while _running(proc.pid):
+        time.sleep(0.1)
+    proc._exited(-1)
+
+
+def _running(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] != "Z"
+    except OSError:               # no /proc: os.kill's answer
+        return True
+
+
+# -- the launcher's side ---------------------------------------------------------------------
+
+def serve(fd: int) -> None:
+    """The launcher: import :data:`PRELOAD`, say ready, then fork a job per request and send
+    each one's pid and, once reaped, its exit code; ends when the studio's end closes."""
+    import importlib
+    sock = socket.socket(fileno=fd)
+    for name in PRELOAD:
+        importlib.import_module(name)
+    from sphgraph.runtime import cli
+    cli.build_parser()                         # the commands' modules, imported by the parser
+    # what is imported now is never collected: out of the collector's reach, so that a job's
+    # collections do not write to (and so copy) every page of it (the gc docs' advice for a
+    # process that forks workers)
+    gc.collect()
+    gc.freeze()
+    wake_r, wake_w = os.pipe()
+    os.set_blocking(wake_w, False)
+    signal.set_wakeup_fd(wake_w)
+    signal.signal(signal.SIGCHLD, lambda *_: None)
+    try:
+        sock.send(json.dumps({"ready": True}).encode())
+    except OSError:                            # the studio has gone already
+        return
+    while True:
+        readable, _, _ = select.select([sock, wake_r], [], [])
+        if wake_r in readable:
+            os.read(wake_r, 4096)
+        _reap(sock)
+        if sock in readable:
+            try:
+                data, fds, _, _ = socket.recv_fds(sock, _MAX_MESSAGE, 3)
+            except OSError:
+                break
+            if not data:
+                break
+            request = json.loads(data)
+            try:
+                reply = {"pid": _fork_job(request["args"], request["env"], fds, sock,
+                                          (wake_r, wake_w))}
+            except OSError as e:               # no fork (EAGAIN, ENOMEM): the job starts cold
+                reply = {"error": str(e)}
+            for f in fds:
+                os.close(f)
+            try:
+                sock.send(json.dumps({"id": request["id"], **reply}).encode())
+            except OSError:
+                break
+    sock.close()
+
+
+def _reap(sock: socket.socket) -> None:
+    while True:
+        try:
+            pid, status = os.waitpid(-1, os.WNOHANG)
+        except ChildProcessError:
+            return
+        if pid == 0:
+            return
+        try:
+            sock.send(json.dumps({"exit": pid, "code": os.waitstatus_to_exitcode(status)})
+                      .encode())
+        except OSError:
+            return
+
+
+def _fork_job(args: list[str], env: dict, fds: list[int], sock: socket.socket,
+              wake: tuple[int, int]) -> int:
+    """Fork the job and return its pid once it has its own session (so that a signal to its
+    process group reaches it from the first moment the studio knows the pid)."""
+    import fcntl                               # POSIX only, as fork itself
+    started_r, started_w = os.pipe()
+    pid = os.fork()
+    if pid:
+        os.close(started_w)
+        os.read(started_r, 1)                  # EOF once the child has its session (or died)
+        os.close(started_r)
+        return pid
+    os.close(started_r)
+    try:                                       # the job: a fresh process from here on
+        os.setsid()
+        os.close(started_w)
+        signal.set_wakeup_fd(-1)
+        signal.signal(signal.SIGCHLD, signal.SIG_DFL)
+        signal.signal(signal.SIGINT, signal.default_int_handler)
+        sock.close()
+        for f in wake:
+            os.close(f)
+        high = [fcntl.fcntl(f, fcntl.F_DUPFD, 3) for f in fds]   # none of them on 0-2 now
+        for k, f in enumerate(high):
+            os.dup2(f, k)
+        for f in {*fds, *high}:
+            os.close(f)
+        # the launcher's own streams (unbuffered, as the studio's jobs are) now write to the
+        # job's pipes; it never wrote to them, so nothing of its own is buffered
+        sys.stdin = sys.stdin or open(0, "r", closefd=False)
+        sys.stdout = sys.stdout or open(1, "w", buffering=1, closefd=False)
+        sys.stderr = sys.stderr or open(2, "w", buffering=1, closefd=False)
+        os.environ.clear()
+        os.environ.update(env)
+        from sphgraph.runtime import cli
+        sys.argv = [cli.__file__, *args]
+        code = _exit_code(cli.main(args))
+    except SystemExit as e:                    # argparse's errors and --help
+        code = _exit_code(e.code)
+    except KeyboardInterrupt:                  # outside the command's own handling: as a
+        _flush()                               # cold process, killed by the signal
+        signal.signal(signal.SIGINT, signal.SIG_DFL)
+        os.kill(os.getpid(), signal.SIGINT)
+        code = 130
+    except BaseException:                      # what a cold process would print and exit 1 on
+        import traceback
+        traceback.print_exc()
+        code = 1
+    _flush()
+    os._exit(code)
+
+
+def _exit_code(code) -> int:
+    """The exit status Python gives ``sys.exit(code)``: None is 0, an int itself, anything
+    else printed to standard error, and 1."""
+    if code is None:
+        return 0
+    if isinstance(code, int):
+        return code & 0xFF
+    print(code, file=sys.stderr)
+    return 1
+
+
+def _flush() -> None:
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except Exception:
+            pass
+
+
+if __name__ == "__main__":
+    serve(int(sys.argv[1]))
