@@ -1,5 +1,5 @@
 """Small builders shared by the tests: real nodes without a scheduler, graph files flattened
-to edit, and a poll for a running run's log."""
+to edit, and polls for a running run's log or any condition."""
 import json
 import subprocess
 import time
@@ -33,6 +33,16 @@ def tank(particles, lo, hi):
 def neighbours(particles, boundary=None, backend="cell_list"):
     node = NeighbourSearch("nb", NeighbourSearch.Params(backend=backend))
     return node.run(ctx(), particles, boundary)["neighbours"]
+
+
+def wait_until(cond, timeout: float = 120.0) -> bool:
+    """Poll ``cond()`` every 50 ms until it holds (True) or ``timeout`` seconds pass (False)."""
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if cond():
+            return True
+        time.sleep(0.05)
+    return False
 
 
 def wait_for_chunks(proc: subprocess.Popen, path: Path, n: int, deadline_s: float = 120.0) -> int:

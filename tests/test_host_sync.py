@@ -6,7 +6,9 @@ torch (SPHGRAPH_NATIVE=0) with the torch cell-list search.
 * per solver, per node and per step of the low dam break: the pair passes (density, viscosity,
   gravity) none; the integrator one (its blow-up check); the neighbour list one (its Verlet
   check) on steps that keep the list, at most 14 on a rebuild (the cell list reads its sizes;
-  then the density pass builds the row blocks, at most 4); WCSPH one (the time step); PCISPH
+  then the density pass builds the row blocks, at most 4), and once per run 2 more, where a
+  rebuild first searches the walls at h and builds their cached index (``Boundary.index``,
+  built at its first use); WCSPH one (the time step); PCISPH
   and DFSPH one for the time step plus one per convergence test they can stop at (PCISPH:
   iterations - min + 1; DFSPH: divergence iterations + 1, density iterations - min + 1); never
   more (the first step may add 4: the prototype particle's gradient sums and the pressure
@@ -45,6 +47,7 @@ def test_counter_counts_reads_and_data_dependent_sizes_only():
 
 
 REBUILD_SYNCS = 14
+WALL_INDEX_SYNCS = 2
 ROWS_SYNCS = 4
 ONCE_SYNCS = 4
 
@@ -81,12 +84,15 @@ def test_host_syncs_per_step_are_bounded(monkeypatch, solver):
         rec = PerNode(sync)
         run_graph(None, prepared=prep, progress=False, on_node=rec.on_node, device="cpu")
     assert len(rec.steps) >= 8
+    wall_index_built = [n for n, s in enumerate(rec.steps) if s["neighbours"] > REBUILD_SYNCS]
+    assert len(wall_index_built) <= 1, rec.steps       # built once, then kept
     for n, s in enumerate(rec.steps):
         once = ONCE_SYNCS if n == 0 else 0      # the prototype particle's sums, then cached
         rebuild = s["neighbours"] > 1
         # a rebuild of the cell list reads its sizes (cells, pairs), and the first pair pass
         # after it builds the row blocks (nodes/rows.py); a kept list is one check
-        assert s["neighbours"] <= (REBUILD_SYNCS if rebuild else 1), s
+        walls = WALL_INDEX_SYNCS if n in wall_index_built else 0
+        assert s["neighbours"] <= (REBUILD_SYNCS + walls if rebuild else 1), s
         assert s["density"] <= (ROWS_SYNCS if rebuild else 0), s
         for nid in ("gravity", "viscosity"):
             assert s.get(nid, 0) == 0, (nid, s)

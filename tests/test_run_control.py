@@ -4,7 +4,6 @@ exactly on T; ``stop`` closes the log properly and exits 130."""
 from __future__ import annotations
 
 import io
-import time
 from pathlib import Path
 
 import pytest
@@ -12,19 +11,12 @@ import pytest
 from sphgraph.runtime.run_control import RunControl
 from sphgraph.runtime.studio.jobs import Job
 from sphgraph.runtime.studio.runlog import RunLog
+from tests.helpers import wait_until
 
 ROOT = Path(__file__).resolve().parent.parent
 TINY = ROOT / "tests" / "data" / "studio" / "tiny_preview.json"
 FRAME = 1.0 / 200.0      # tiny_preview's output.particles fps
 
-
-def _wait(cond, timeout=120.0):
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if cond():
-            return True
-        time.sleep(0.05)
-    return False
 
 
 def _frames_before(t: float) -> int:
@@ -40,14 +32,14 @@ def test_pause_step_stop_a_real_run(tmp_path, monkeypatch):
     job.start()
     try:
         assert job.pause()
-        assert _wait(lambda: job.state == "paused"), list(job.lines)
+        assert wait_until(lambda: job.state == "paused"), list(job.lines)
         t0 = job.time
         assert 0 < t0 < 0.03
         log = RunLog(out / "run.mcap")
         log.refresh()
         assert len(log.frames) == _frames_before(t0)      # the file was written out
         assert job.step(3 * FRAME)
-        assert _wait(lambda: job.state == "paused" and job.time >= 3 * FRAME - 1e-12)
+        assert wait_until(lambda: job.state == "paused" and job.time >= 3 * FRAME - 1e-12)
         assert job.time == pytest.approx(3 * FRAME, abs=1e-12)   # landed on the frame time
         log.refresh()
         assert len(log.frames) == 3 and log.frames[-1].time == pytest.approx(2 * FRAME)

@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import os
 import signal
-import time
 from pathlib import Path
 
 import pytest
@@ -14,6 +13,7 @@ from mcap.reader import make_reader
 
 from sphgraph.runtime.studio import warm_start
 from sphgraph.runtime.studio.jobs import Job, Jobs
+from tests.helpers import wait_until
 
 ROOT = Path(__file__).resolve().parent.parent
 TINY = ROOT / "tests" / "data" / "studio" / "tiny_preview.json"
@@ -74,9 +74,9 @@ def test_pause_step_stop_and_signals_reach_a_warm_run(jobs, tmp_path):
     assert job.warm
     try:
         assert job.pause()
-        assert _wait(lambda: job.state == "paused"), list(job.lines)
+        assert wait_until(lambda: job.state == "paused"), list(job.lines)
         assert job.step(job.time + 0.005)
-        assert _wait(lambda: job.state == "paused" and job.steps > 0)
+        assert wait_until(lambda: job.state == "paused" and job.steps > 0)
         job.stop()                                # the stop command: log closed, exit 130
         assert job.returncode == 130 and job.state == "stopped"
     finally:
@@ -85,7 +85,7 @@ def test_pause_step_stop_and_signals_reach_a_warm_run(jobs, tmp_path):
     other = Job("hr", ["run", str(TINY), "--out", str(tmp_path / "hr"), "--until", "5"],
                 control=False)
     other.start(jobs.launcher)
-    assert other.warm and _wait(lambda: (tmp_path / "hr" / "run.mcap").exists())
+    assert other.warm and wait_until(lambda: (tmp_path / "hr" / "run.mcap").exists())
     assert os.getpgid(other.pid) == other.pid    # a session of its own
     os.killpg(other.pid, signal.SIGINT)
     assert other.wait(60) == 130, list(other.lines)
@@ -121,7 +121,7 @@ def test_jobs_start_cold_where_the_launcher_cannot_serve_them(tmp_path, monkeypa
         jobs.start(job)
         assert job.warm
         os.kill(jobs.launcher._proc.pid, signal.SIGKILL)
-        assert _wait(lambda: not jobs.launcher.ready)
+        assert wait_until(lambda: not jobs.launcher.ready)
         os.killpg(job.pid, signal.SIGKILL)
         assert job.wait(60) == -1 and not job.alive
         # and from then on jobs start cold
@@ -130,12 +130,3 @@ def test_jobs_start_cold_where_the_launcher_cannot_serve_them(tmp_path, monkeypa
         assert not after.warm and after.wait(120) == 0
     finally:
         jobs.close()
-
-
-def _wait(cond, timeout=120.0):
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if cond():
-            return True
-        time.sleep(0.05)
-    return False

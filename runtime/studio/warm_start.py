@@ -40,6 +40,8 @@ import threading
 import time
 from typing import Sequence
 
+from sphgraph.runtime.outdir import pid_alive
+
 __all__ = ["WarmLauncher", "WarmProcess", "PRELOAD"]
 
 # what the launcher imports before it serves: the CLI with every command's module (its parser
@@ -246,12 +248,9 @@ def _wait_for_pid(proc: WarmProcess) -> None:
 
 
 def _running(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
+    """Alive and not a zombie."""
+    if not pid_alive(pid):
         return False
-    except PermissionError:
-        return True
     try:
         with open(f"/proc/{pid}/stat") as f:
             return f.read().rsplit(")", 1)[1].split()[0] != "Z"
