@@ -234,16 +234,28 @@ SOLID_KERNELS = Extension("sphgraph_native_solids", _HERE / "native_solids.cpp",
                           "native box-collision kernels")
 
 
-def build_all() -> int:
+EXTENSIONS = (NEIGHBOUR_SEARCH, PAIR_KERNELS, GUIDE_KERNELS, MATCH_KERNELS, SOLID_KERNELS)
+
+
+def build_all(extensions: tuple[Extension, ...] = EXTENSIONS, workers: int | None = None,
+              say: Callable[[str], None] = print) -> int:
     """Compile (or load from the cache) every native extension now, saying what is available:
     ``python -m sphgraph.nodes.native_build`` (scripts/setup.sh runs it, so that no run or test
-    pays the first build). Exit status 0 either way: the pure-torch paths serve without them."""
+    pays the first build). The builds run side by side, ``workers`` at once (default: one per
+    core): each is one compiler process on one source file, so on two cores the five take
+    about half the time they take one after another. Exit status 0 either way: the pure-torch
+    paths serve without them."""
     import time
+    from concurrent.futures import ThreadPoolExecutor, as_completed
     t0 = time.perf_counter()
-    for ext in (NEIGHBOUR_SEARCH, PAIR_KERNELS, GUIDE_KERNELS, MATCH_KERNELS, SOLID_KERNELS):
-        ext.load()
-        state = "ready" if ext.module is not None else f"unavailable ({ext.error})"
-        print(f"{ext.what}: {state} ({time.perf_counter() - t0:.0f} s)")
+    ensure_ninja_on_path()                  # once, before the threads (it may edit PATH)
+    workers = workers or min(len(extensions), os.cpu_count() or 1)
+    with ThreadPoolExecutor(max_workers=max(1, workers), thread_name_prefix="build") as pool:
+        futures = {pool.submit(ext.load): ext for ext in extensions}
+        for done in as_completed(futures):
+            ext = futures[done]
+            state = "ready" if ext.module is not None else f"unavailable ({ext.error})"
+            say(f"{ext.what}: {state} ({time.perf_counter() - t0:.0f} s)")
     return 0
 
 

@@ -39,8 +39,9 @@ export PIP_DEFAULT_TIMEOUT="${PIP_DEFAULT_TIMEOUT:-60}"
 $PIP install -q --upgrade pip setuptools wheel
 .venv/bin/python -c "import torch" 2>/dev/null || $PIP install -q torch==2.13.0
 $PIP install -q -e ".[$EXTRAS]"
-# compile the C++ fast paths now (once per machine, 1-2 minutes; cached by torch), so that no
-# run or test pays it; without a compiler the pure-torch paths serve, with a warning
+# compile the C++ fast paths now (once per machine, 2-3 minutes on 2 cores, the builds side by
+# side; cached by torch), so that no run or test pays it; without a compiler the pure-torch
+# paths serve, with a warning
 .venv/bin/python -m sphgraph.nodes.native_build
 if [ "$CLUSTER" = 1 ]; then
   if ! .venv/bin/python -c "import torch_cluster" 2>/dev/null; then

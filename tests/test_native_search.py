@@ -7,6 +7,7 @@ if it is not cached yet (~30-60 s once per machine); a build failure fails the t
 from __future__ import annotations
 
 import math
+from pathlib import Path
 from dataclasses import replace
 
 import pytest
@@ -502,3 +503,32 @@ def test_a_builds_folder_is_named_for_its_source_and_the_headers_it_includes(tmp
     (tmp_path / "c.h").unlink()
     with pytest.raises(FileNotFoundError, match=r"c\.h \(included by b\.h\)"):
         build_directory("x", tmp_path / "a.cpp")
+
+
+def test_the_builds_run_side_by_side_and_each_says_what_it_gave():
+    """``build_all`` (what scripts/setup.sh runs) builds the extensions at once, one per worker:
+    two builds that each wait for the other at a barrier both finish (one after the other,
+    the barrier would time out and both would fail); a build that fails is reported with its
+    one-line reason, and the status stays 0 (the torch paths serve without it)."""
+    import threading
+    from sphgraph.nodes.native_build import Extension, build_all
+    meet = threading.Barrier(2, timeout=30)
+
+    def build(value):
+        def run():
+            meet.wait()
+            return value
+        return run
+
+    def broken():
+        raise RuntimeError("no C++ compiler: 'c++' is not on PATH")
+
+    a = Extension("a", Path("a.cpp"), "kernels a", build=build("A"))
+    b = Extension("b", Path("b.cpp"), "kernels b", build=build("B"))
+    c = Extension("c", Path("c.cpp"), "kernels c", build=broken)
+    said = []
+    assert build_all((a, b, c), workers=2, say=said.append) == 0
+    assert (a.module, b.module, a.error, b.error) == ("A", "B", None, None)
+    assert sorted(line.split(" (")[0] for line in said) == [
+        "kernels a: ready", "kernels b: ready", "kernels c: unavailable"]
+    assert "no C++ compiler" in c.error and any("no C++ compiler" in s for s in said)
