@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Creates .venv and installs sphgraph into it.
 # Usage: scripts/setup.sh [--cluster] [--export] [--studio] [--ray] [--triton] [--all]
-#   --cluster  also builds torch-cluster from source (5-12 minutes on 2 cores) for its backend.
+#   --cluster  also builds torch-cluster from source (about 7 minutes on 2 cores) for its backend.
 #   --export   also installs the extra `export` (plyfile, meshio, pysplashsurf: prebuilt wheels)
 #              for sphgraph export / surface and the output.surface node.
 #   --studio   also installs the studio (viser), Playwright's Python client and Debian's
@@ -45,9 +45,19 @@ $PIP install -q -e ".[$EXTRAS]"
 .venv/bin/python -m sphgraph.nodes.native_build
 if [ "$CLUSTER" = 1 ]; then
   if ! .venv/bin/python -c "import torch_cluster" 2>/dev/null; then
-    echo "building torch-cluster from source (5-12 minutes on 2 cores)..."
-    # no build isolation: build against the torch installed above, not a fresh download
-    $PIP install -q --no-build-isolation "torch-cluster>=1.6"
+    echo "building torch-cluster from source (about 7 minutes on 2 cores)..."
+    # no build isolation: build against the torch installed above, not a fresh download.
+    # Its setup.py compiles its nine modules one after the other (no ninja); setuptools'
+    # build_ext builds them side by side with `parallel`, set here through distutils' extra
+    # config file (DIST_EXTRA_CONFIG), one job per core. And without debug information
+    # (Python's own flags, then -g0): its link strips it anyway (-s), and writing it took a
+    # third of the compile (docs/benchmarks.md, "The set-up's builds")
+    cfg="$(mktemp)"
+    printf '[build_ext]\nparallel = %s\n' "$(nproc 2>/dev/null || echo 2)" > "$cfg"
+    flags="$(.venv/bin/python -c 'import sysconfig; print(sysconfig.get_config_var("CFLAGS") or "")') -g0"
+    DIST_EXTRA_CONFIG="$cfg" CFLAGS="$flags" CXXFLAGS="$flags" \
+      $PIP install -q --no-build-isolation "torch-cluster>=1.6"
+    rm -f "$cfg"
   fi
 fi
 if [ "$STUDIO" = 1 ] && [ ! -x /usr/bin/chromium ]; then
