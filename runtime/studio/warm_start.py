@@ -131,14 +131,12 @@ class WarmLauncher:
                 return not self._gone.is_set()
         return self.ready
 
-    def spawn(self, args: Sequence[str], env: dict | None = None,
-              cwd: str | None = None) -> WarmProcess | None:
+    def spawn(self, args: Sequence[str], env: dict | None = None) -> WarmProcess | None:
         """``python -m sphgraph.runtime.cli ARGS`` forked from the launcher, its stdin a pipe
         and its stdout and stderr one pipe (text, line-buffered: as the studio's Popen); None
         where it must start cold."""
         env = self.env if env is None else env
-        if not self.ready or _at_load(env) != _at_load(self.env) \
-                or (cwd or os.getcwd()) != self.cwd:
+        if not self.ready or _at_load(env) != _at_load(self.env) or os.getcwd() != self.cwd:
             return None
         in_r, in_w = os.pipe()
         out_r, out_w = os.pipe()
