@@ -155,7 +155,16 @@ class PairGradients:
         if self.walls and boundary.psi.dtype != p.x.dtype:
             self.fused = None
         self._accel, self._accel_version, self._accel_rows = None, -1, None
+        self._gain = None
         self.whole = True          # a whole solve in one native call where it can (``solve``)
+
+    def gain(self, alpha: torch.Tensor, omega: float, dt: float) -> torch.Tensor:
+        """The Jacobi gain omega alpha / dt^2 of both solves, computed once a step (the same
+        tensor for the same alpha, omega and dt)."""
+        key = (alpha, omega, dt)
+        if self._gain is None or self._gain[0][0] is not alpha or self._gain[0][1:] != key[1:]:
+            self._gain = (key, omega * alpha / (dt * dt))
+        return self._gain[1]
 
     def _fused(self, *tensors: torch.Tensor):
         """The fused kernels when every tensor is a CPU tensor of the particles' dtype (else

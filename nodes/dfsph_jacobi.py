@@ -52,7 +52,7 @@ def solve_divergence(p: Particles, rho: torch.Tensor, grads: PairGradients, alph
     Returns (v, iterations, error before, error after), errors as (mean, max) of
     max(r, 0) / rho0."""
     rho0 = p.rest_density
-    gain = omega * alpha / (dt * dt)
+    gain = grads.gain(alpha, omega, dt)
     no_head = torch.zeros_like(p.x)          # Adami extrapolation of kappa_v, no gravity head
     solved = grads.solve(gain, rho, no_head, p.v, dt, False, eta_v, 0, max_iterations,
                          DIVERGING)
@@ -81,7 +81,7 @@ def solve_density(p: Particles, rho: torch.Tensor, grads: PairGradients, alpha: 
     mean max(r, 0) / rho0 < eta after at least ``min_iterations``.
     Returns (v*, kappa, iterations, (mean, max) error)."""
     rho0 = p.rest_density
-    gain = omega * alpha / (dt * dt)
+    gain = grads.gain(alpha, omega, dt)
     solved = grads.solve(gain, rho, a_np, v_base, dt, True, eta,
                          min(min_iterations, max_iterations), max_iterations, DIVERGING)
     if solved is not None:

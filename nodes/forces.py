@@ -21,6 +21,7 @@
 """
 from __future__ import annotations
 
+import functools
 import math
 
 import torch
@@ -327,5 +328,12 @@ class Gravity(Node):
     Params = GravityParams
 
     def run(self, ctx, particles):
-        g = torch.tensor(self.params.g, dtype=particles.x.dtype, device=particles.device)
+        g = _constant_vector(tuple(self.params.g), particles.x.dtype, particles.device)
         return {"accel": g.expand(particles.n, 3)}
+
+
+@functools.lru_cache(maxsize=16)
+def _constant_vector(g: tuple[float, float, float], dtype: torch.dtype,
+                     device: torch.device) -> torch.Tensor:
+    """A constant (3,) tensor, made once per value, dtype and device (read, never written)."""
+    return torch.tensor(g, dtype=dtype, device=device)

@@ -18,6 +18,7 @@ from pydantic import Field
 
 from sphgraph.graph import Node, NodeParams, Port
 from sphgraph.nodes.errors import InputMismatch, NumericalError
+from sphgraph.nodes.state_ops import advance, maxima
 from sphgraph.nodes.types import BOUNDARY, PARTICLES, TIME_STEP, VECTOR_FIELD, Boundary, \
     Particles, TimeStep
 
@@ -53,15 +54,13 @@ class SymplecticEuler(Node):
         if tuple(accel.shape) != tuple(p.v.shape):
             raise InputMismatch(f"its accel has {accel.shape[0]} rows but its particles are "
                                 f"{p.n}")
-        v = p.v + dt.dt * accel
-        x = p.x + dt.dt * v
+        x, v = advance(p.x, p.v, accel, dt.dt)
         if boundary is not None:
             m = self.params.wall_margin * p.spacing
             for solid in boundary.solids:
                 x, v = solid.collide(p.x, x, v, m)
         if p.n:
-            speed2 = (v * v).sum(-1)
-            vmax2, xmax = torch.stack([speed2.max(), x.abs().max()]).tolist()
+            vmax2, xmax = maxima(norms=(v,), absolute=(x,))
             if not (math.isfinite(vmax2) and math.isfinite(xmax)):
                 bad = ~(torch.isfinite(x).all(-1) & torch.isfinite(v).all(-1))
                 raise NumericalError(self.id, p.step + 1, p.time + dt.dt,
@@ -69,7 +68,7 @@ class SymplecticEuler(Node):
                                      f"{int(bad.sum())} particle(s), first {_where(p, bad)}; "
                                      f"{_HINT}")
             if vmax2 > self.params.max_speed ** 2:
-                fast = speed2 > self.params.max_speed ** 2
+                fast = (v * v).sum(-1) > self.params.max_speed ** 2
                 raise NumericalError(self.id, p.step + 1, p.time + dt.dt,
                                      f"speed {math.sqrt(vmax2):.3g} m/s exceeds max_speed "
                                      f"{self.params.max_speed:g} m/s (runaway velocity) for "

@@ -11,7 +11,7 @@ pair kernels warn with it and fall back to torch.
 
 This module depends on nothing else of sphgraph: the extensions are declared here as data
 (:data:`NEIGHBOUR_SEARCH`, :data:`PAIR_KERNELS`, :data:`GUIDE_KERNELS`,
-:data:`MATCH_KERNELS`, :data:`SOLID_KERNELS`), and the modules that
+:data:`MATCH_KERNELS`, :data:`SOLID_KERNELS`, :data:`STATE_KERNELS`), and the modules that
 use them import them. ``python -m sphgraph.nodes.native_build`` compiles them all now
 (scripts/setup.sh runs it).
 """
@@ -232,9 +232,12 @@ MATCH_KERNELS = Extension("sphgraph_native_match", _HERE / "control" / "native_m
                           "native match-point kernels")
 SOLID_KERNELS = Extension("sphgraph_native_solids", _HERE / "native_solids.cpp",
                           "native box-collision kernels")
+STATE_KERNELS = Extension("sphgraph_native_state", _HERE / "native_state.cpp",
+                          "native whole-state kernels")
 
 
-EXTENSIONS = (NEIGHBOUR_SEARCH, PAIR_KERNELS, GUIDE_KERNELS, MATCH_KERNELS, SOLID_KERNELS)
+EXTENSIONS = (NEIGHBOUR_SEARCH, PAIR_KERNELS, GUIDE_KERNELS, MATCH_KERNELS, SOLID_KERNELS,
+              STATE_KERNELS)
 
 
 def build_all(extensions: tuple[Extension, ...] = EXTENSIONS, workers: int | None = None,

@@ -25,6 +25,7 @@ the torch bodies, :func:`clamp_to_box_torch` and :meth:`BoxSolid.collide_torch`)
 """
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import torch
@@ -60,9 +61,20 @@ class Solid:
         return x, v
 
 
-def _box_tensors(lo: Vec3, hi: Vec3, like: torch.Tensor):
-    return (torch.tensor(lo, dtype=like.dtype, device=like.device),
-            torch.tensor(hi, dtype=like.dtype, device=like.device))
+def _box_tensors(lo: Vec3, hi: Vec3, like: torch.Tensor, grow: float = 0.0):
+    """The corners as tensors of ``like``'s dtype and device, grown by ``grow`` on every side
+    (lo - grow, hi + grow, by tensor arithmetic); made once per box, grow, dtype and device
+    (two small tensors a step and solid saved; nothing writes into them)."""
+    return _corners(tuple(lo), tuple(hi), float(grow), like.dtype, like.device)
+
+
+@functools.lru_cache(maxsize=64)
+def _corners(lo: Vec3, hi: Vec3, grow: float, dtype: torch.dtype, device: torch.device):
+    lo_t = torch.tensor(lo, dtype=dtype, device=device)
+    hi_t = torch.tensor(hi, dtype=dtype, device=device)
+    if grow:
+        lo_t, hi_t = lo_t - grow, hi_t + grow
+    return lo_t, hi_t
 
 
 def native_kernels(*tensors: torch.Tensor):
@@ -102,8 +114,7 @@ class BoxContainer(Solid):
         return torch.minimum(x - lo, hi - x).min(-1).values
 
     def collide(self, x_old, x, v, margin):
-        lo, hi = _box_tensors(self.lo, self.hi, x)
-        return clamp_to_box(x, v, lo + margin, hi - margin)
+        return clamp_to_box(x, v, *_box_tensors(self.lo, self.hi, x, -margin))
 
 
 @dataclass(frozen=True)
@@ -140,8 +151,7 @@ class BoxSolid(Solid):
         scenes", SIGGRAPH). A particle already inside at x_old leaves by the nearest face. On
         the CPU the native kernel (the same arithmetic, bit for bit), else
         :meth:`collide_torch`."""
-        lo, hi = _box_tensors(self.lo, self.hi, x)
-        lo, hi = lo - margin, hi + margin
+        lo, hi = _box_tensors(self.lo, self.hi, x, margin)
         ext = native_kernels(x, x_old, v)
         if ext is not None:
             return tuple(ext.box_solid_collide(x_old, x, v, lo, hi))
@@ -149,8 +159,7 @@ class BoxSolid(Solid):
 
     def collide_torch(self, x_old, x, v, margin):
         """:meth:`collide` by tensor operations (any device; the native kernel's reference)."""
-        lo, hi = _box_tensors(self.lo, self.hi, x)
-        return self._collide_torch(x_old, x, v, lo - margin, hi + margin)
+        return self._collide_torch(x_old, x, v, *_box_tensors(self.lo, self.hi, x, margin))
 
     def _collide_torch(self, x_old, x, v, lo, hi):
         d = x - x_old

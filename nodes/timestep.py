@@ -18,6 +18,7 @@ from pydantic import Field, model_validator
 
 from sphgraph.graph import Node, NodeParams, Port
 from sphgraph.nodes.errors import NumericalError
+from sphgraph.nodes.state_ops import maxima
 from sphgraph.nodes.types import FLOAT, PARTICLES, TIME_STEP, VECTOR_FIELD, Particles, TimeStep
 
 
@@ -48,8 +49,7 @@ def choose_dt(node_id: str, p: Particles, accel: torch.Tensor, params: TimeStepP
         dt, limit = params.fixed_dt, "fixed_dt"
     else:
         if p.n:
-            vmax2, amax2 = torch.stack([(p.v * p.v).sum(-1).max(),
-                                        (accel * accel).sum(-1).max()]).tolist()
+            vmax2, amax2 = maxima(norms=(p.v, accel))     # one host read
         else:
             vmax2 = amax2 = 0.0
         vmax, amax = math.sqrt(max(vmax2, 0.0)), math.sqrt(max(amax2, 0.0))

@@ -13,6 +13,7 @@ from typing import Any
 import torch
 
 from sphgraph.nodes.rows import Rows
+from sphgraph.nodes.state_ops import maxima
 
 # Port type names (graph/ compares them as plain strings)
 PARTICLES = "Particles"
@@ -195,8 +196,7 @@ class NeighbourList:
         :meth:`comparable`. One host sync."""
         if p.n == 0:
             return 0.0, 0.0
-        d2, big = torch.stack([((p.x - self.reference_x) ** 2).sum(-1).max(),
-                               p.x.abs().max()]).tolist()      # one host sync per step
+        d2, big = maxima(distance=(p.x, self.reference_x), absolute=(p.x,))  # one host sync
         if not (math.isfinite(d2) and math.isfinite(big)):
             return None                  # let the search report the bad positions
         # rounding margin: the float32 distances of the build and of now are each off by a few
