@@ -61,7 +61,9 @@ def _holder_text(raw: str) -> str:
 
 
 def pid_alive(pid: int) -> bool:
-    """Whether a process with this pid runs on this host (another user's counts)."""
+    """Whether a process with this pid runs on this host (another user's counts). A zombie
+    (exited, not yet reaped: in a container whose first process reaps nothing, a killed run
+    stays one) does not run and holds nothing."""
     if pid <= 0:
         return False
     try:
@@ -72,7 +74,16 @@ def pid_alive(pid: int) -> bool:
         return True
     except OSError:
         return False
-    return True
+    return not _zombie(pid)
+
+
+def _zombie(pid: int) -> bool:
+    """Linux: the process's state in /proc is Z; elsewhere (no /proc) False."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] == "Z"
+    except (OSError, IndexError):
+        return False
 
 
 class RunLock:

@@ -4,8 +4,11 @@ the same way; where the launcher cannot serve a job (another environment, closed
 job starts cold or ends without hanging."""
 from __future__ import annotations
 
+import json
 import os
 import signal
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -130,3 +133,50 @@ def test_jobs_start_cold_where_the_launcher_cannot_serve_them(tmp_path, monkeypa
         assert not after.warm and after.wait(120) == 0
     finally:
         jobs.close()
+
+
+ORPHANS = """
+import json, os, signal, sys
+from pathlib import Path
+from sphgraph.runtime.studio import warm_start
+from sphgraph.runtime.studio.jobs import Job, Jobs
+from tests.helpers import wait_until
+tiny, out = sys.argv[1], Path(sys.argv[2])
+subreaper = warm_start.become_subreaper()
+jobs = Jobs(warm=True)
+assert jobs.launcher.wait_ready()
+runs = [Job(name, ["run", tiny, "--out", str(out / name), "--until", "5"], control=False)
+        for name in ("a", "b")]
+for job in runs:
+    jobs.start(job)
+    assert job.warm and wait_until(lambda: (out / job.name / "run.mcap").exists())
+os.kill(jobs.launcher._proc.pid, signal.SIGKILL)
+assert wait_until(lambda: not jobs.launcher.ready)
+os.killpg(runs[0].pid, signal.SIGINT)            # the run's own exit: 130
+os.killpg(runs[1].pid, signal.SIGKILL)
+print(json.dumps({"subreaper": subreaper, "codes": [job.wait(60) for job in runs]}))
+jobs.close()
+"""
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="PR_SET_CHILD_SUBREAPER is "
+                    "Linux's; elsewhere a job outliving its launcher ends with -1 (above)")
+def test_a_subreaper_reads_the_exit_codes_of_jobs_that_outlive_their_launcher(tmp_path):
+    """As ``sphgraph studio`` runs: its process the subreaper of its descendants, so the warm
+    jobs of a killed launcher become its children and report their real exit codes (in a
+    process of its own, not to make the test session a subreaper)."""
+    done = subprocess.run([sys.executable, "-c", ORPHANS, str(TINY), str(tmp_path)],
+                          cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-2000:]
+    result = json.loads(done.stdout.strip().splitlines()[-1])
+    assert result == {"subreaper": True, "codes": [130, -signal.SIGKILL]}
+
+
+def test_a_zombie_holds_nothing(tmp_path):
+    """An exited process not yet reaped (what a killed run stays where nothing reaps it) is
+    not alive: its run folder's lock is stale, a job waiting on it ends."""
+    from sphgraph.runtime.outdir import pid_alive
+    child = subprocess.Popen([sys.executable, "-c", "pass"])
+    assert wait_until(lambda: not pid_alive(child.pid))       # a zombie until the wait below
+    assert Path(f"/proc/{child.pid}").exists() or not sys.platform.startswith("linux")
+    assert child.wait(10) == 0 and not pid_alive(child.pid)

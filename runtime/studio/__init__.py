@@ -28,7 +28,10 @@ def cmd_studio(args) -> int:
             from None
     from sphgraph.runtime.studio.app import Studio
     from sphgraph.runtime.studio.runs import open_target
+    from sphgraph.runtime.studio.warm_start import become_subreaper
     opened = open_target(args.target, args.workdir)
+    if not args.cold_start:
+        become_subreaper()      # a warm run outliving its launcher still reports its exit code
     try:
         studio = Studio(opened, host=args.host, port=args.port, device=args.device,
                         autorun=not args.no_run, warm_start=not args.cold_start)

@@ -188,7 +188,8 @@ class WarmLauncher:
     def _read(self) -> None:
         """Messages from the launcher: ready, a fork's pid (the reply to a spawn), a child's
         exit code. At its end (the launcher gone) every child still running is waited for by
-        its pid, its exit code then unknown (-1)."""
+        its pid (:func:`_wait_for_pid`: its real exit code where this process is a subreaper,
+        else unknown, -1)."""
         try:
             while True:
                 data = self._sock.recv(_MAX_MESSAGE)
@@ -237,23 +238,49 @@ def _at_load(env: dict) -> dict:
     return {k: v for k, v in env.items() if k.startswith(READ_AT_LOAD)}
 
 
-def _wait_for_pid(proc: WarmProcess) -> None:
-    """Wait until a job whose launcher has gone has exited: its process is gone, or a zombie
-    that nobody reaps (an orphan where the container's first process is not an init)."""
-    while _running(proc.pid):
-        time.sleep(0.1)
-    proc._exited(-1)
+PR_SET_CHILD_SUBREAPER = 36     # <linux/prctl.h>
+ORPHAN_GRACE_S = 2.0            # a job not (yet) this process's child and not running: how
+                                # long its reparenting may still take before the code is -1
 
 
-def _running(pid: int) -> bool:
-    """Alive and not a zombie."""
-    if not pid_alive(pid):
+def become_subreaper() -> bool:
+    """Make this process the reaper of its orphaned descendants (Linux:
+    ``prctl(PR_SET_CHILD_SUBREAPER)``), so that a job forked by the launcher becomes this
+    process's child if the launcher dies, and its exit code is read as a parent reads it
+    (:func:`_wait_for_pid`). ``sphgraph studio`` calls it before it starts the launcher. The
+    price: any other orphaned descendant of this process (a job's own child outliving it) is
+    reparented here too and stays a zombie until this process ends. False where the platform
+    does not offer it (then such a job's exit code is unknown, -1)."""
+    if not sys.platform.startswith("linux"):
         return False
     try:
-        with open(f"/proc/{pid}/stat") as f:
-            return f.read().rsplit(")", 1)[1].split()[0] != "Z"
-    except OSError:               # no /proc: os.kill's answer
-        return True
+        import ctypes
+        libc = ctypes.CDLL(None, use_errno=True)
+        return libc.prctl(PR_SET_CHILD_SUBREAPER, 1, 0, 0, 0) == 0
+    except (OSError, AttributeError):
+        return False
+
+
+def _wait_for_pid(proc: WarmProcess) -> None:
+    """Wait until a job whose launcher has gone has exited. Once it has been reparented to
+    this process (a subreaper: :func:`become_subreaper`) its real exit code is read by
+    ``waitpid``; otherwise (no subreaper, or another process reaped it) the wait ends when its
+    process is gone or a zombie nobody here can reap, the exit code then unknown (-1)."""
+    gone_since = None
+    while True:
+        try:
+            pid, status = os.waitpid(proc.pid, os.WNOHANG)
+        except ChildProcessError:      # not this process's child, or not yet reparented
+            pid = status = None
+        if pid:
+            proc._exited(os.waitstatus_to_exitcode(status))
+            return
+        if pid is None and not pid_alive(proc.pid):
+            gone_since = time.monotonic() if gone_since is None else gone_since
+            if time.monotonic() - gone_since > ORPHAN_GRACE_S:
+                proc._exited(-1)
+                return
+        time.sleep(0.05)
 
 
 # -- the launcher's side ---------------------------------------------------------------------
