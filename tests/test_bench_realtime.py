@@ -32,7 +32,15 @@ def test_rounds_alternate_with_a_baseline_and_run_what_an_in_process_run_does(tm
         assert r["particles"] == expected.state["fluid"].n
         assert r["threads"] == (1 if r["arm"] == "baseline" else 2)
         assert r["wall_s"] > 0
-    assert len(seen) == 4 and all("splash_preview" in line for line in seen)
+    runs = [line for line in seen if "compute probe" not in line]
+    assert len(runs) == 4 and all("splash_preview" in line for line in runs)
+    probes = result["compute_probe"]
+    assert [line.split(":")[0].strip() for line in seen if "compute probe" in line] == \
+        ["before", "after"]
+    for probe in (probes["before"], probes["after"]):
+        assert probe["one_thread_ms"] > 0 and probe["all_threads_ms"] > 0
+        assert probe["speedup"] == pytest.approx(probe["one_thread_ms"] /
+                                                 probe["all_threads_ms"], rel=1e-2)
     entry = result["summary"]["splash_preview"]
     this = sorted(r["wall_s"] for r in rows if r["arm"] == "this")
     base = [r["wall_s"] for r in rows if r["arm"] == "baseline"]
@@ -149,3 +157,14 @@ def test_bad_input_is_one_line_and_exit_2(capsys, tmp_path):
     assert "the run failed (exit 2)" in err[3] and "(this)" in err[3]
     assert "did not print sphgraph's graphs folder" in err[4]
     assert "given twice" in err[5] and "--threads" in err[6]
+
+
+def test_the_compute_probe_times_one_thread_and_all_and_restores_the_count():
+    import torch
+
+    from sphgraph.runtime.bench.common import compute_probe, describe_probe
+    before = torch.get_num_threads()
+    probe = compute_probe(repeats=2)
+    assert torch.get_num_threads() == before == probe["threads"]
+    assert probe["one_thread_ms"] > 0 and probe["all_threads_ms"] > 0
+    assert f"{probe['speedup']:.2f}x" in describe_probe(probe)

@@ -57,6 +57,41 @@ def machine(device: torch.device | str | None = None) -> dict[str, Any]:
     return info
 
 
+PROBE_SIZE = 640        # the compute probe's square float32 matmul: 0.5 GFLOP
+
+
+def compute_probe(repeats: int = 5) -> dict[str, Any]:
+    """What the machine's cores give right now, for reading a wall time taken on a shared VM:
+    the best of ``repeats`` float32 matmuls (PROBE_SIZE^3) on one thread and on torch's
+    threads, and their ratio. A host that gives its two vCPUs one core's compute (measured
+    on the 2-core VM in a slow stretch: 1.03x) shows here, where a preview's wall time alone
+    cannot tell a slower code from a slower machine."""
+    a = torch.randn(PROBE_SIZE, PROBE_SIZE, generator=torch.Generator().manual_seed(0))
+    threads = torch.get_num_threads()
+
+    def best(n: int) -> float:
+        torch.set_num_threads(n)
+        torch.mm(a, a)
+        times = []
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            torch.mm(a, a)
+            times.append(time.perf_counter() - t0)
+        return min(times)
+
+    try:
+        one, many = best(1), best(threads)
+    finally:
+        torch.set_num_threads(threads)
+    return {"matmul": PROBE_SIZE, "one_thread_ms": round(one * 1e3, 3), "threads": threads,
+            "all_threads_ms": round(many * 1e3, 3), "speedup": round(one / many, 3)}
+
+
+def describe_probe(probe: dict[str, Any]) -> str:
+    return (f"compute probe: {probe['matmul']}^3 matmul {probe['one_thread_ms']:.1f} ms on one "
+            f"thread, {probe['speedup']:.2f}x that on {probe['threads']}")
+
+
 def set_threads(n: int | None) -> None:
     """``--threads N``: torch's CPU threads (intra-op). On a loaded machine one thread per
     process avoids OpenMP threads spinning against other processes for the same cores."""

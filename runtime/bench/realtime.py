@@ -12,7 +12,10 @@ the simulated time.
 A graph is a shipped graph's name (``graphs/NAME.json``) or a file, with ``:SECONDS`` for its
 end time (default: the graph's own). The defaults are the issue's bars: the splash preview
 over 0.3 s and the obstacle preview over 0.6 s, each at least as fast as real time
-(``realtime`` = simulated / wall seconds, at least 1).
+(``realtime`` = simulated / wall seconds, at least 1). Before the first round and after the
+last, a compute probe (``common.compute_probe``: a matmul on one thread and on all) says what
+the machine's cores gave then: on a shared VM a slow stretch, or two vCPUs giving one core's
+compute, shows there and not in the wall times alone.
 
 With a baseline, the two alternate round by round, and each round's ratio is this code's
 wall time over the baseline's: on a shared machine whose speed drifts within minutes, only
@@ -36,8 +39,8 @@ import tempfile
 from pathlib import Path
 
 from sphgraph.graph.errors import did_you_mean
-from sphgraph.runtime.bench.common import GRAPHS, json_line, machine, parse_list, positive, \
-    write_json
+from sphgraph.runtime.bench.common import GRAPHS, compute_probe, describe_probe, json_line, \
+    machine, parse_list, positive, write_json
 from sphgraph.runtime.errors import CommandError
 from sphgraph.runtime.sweep.task import last_json_object
 
@@ -173,7 +176,10 @@ def realtime(graphs: list[tuple[str, float | None]], rounds: int = 5,
         arms.insert(0, ("baseline", python, folder, {**env, **(baseline_env or {})}))
     plan = [(name, until, {arm: graph_path(name, folder) for arm, _, folder, _ in arms})
             for name, until in graphs]
+    probe = compute_probe()
+    log(f"  before: {describe_probe(probe)}")
     result = {"benchmark": "realtime", "machine": machine(device or "auto"),
+              "compute_probe": {"before": probe},
               "rounds": int(rounds), "complete": False,
               "arms": {arm: {"python": python, "env": arm_env,
                              "graphs": {name: str(paths[arm]) for name, _, paths in plan}}
@@ -193,6 +199,8 @@ def realtime(graphs: list[tuple[str, float | None]], rounds: int = 5,
                     f"({row['time'] / row['wall_s']:.2f}x real time)")
                 if out:
                     write_json(out, result)
+    result["compute_probe"]["after"] = probe = compute_probe()
+    log(f"  after:  {describe_probe(probe)}")
     result["summary"] = summarise(rows, names, [arm for arm, *_ in arms])
     for arm, *_ in arms:         # the runs' own thread counts (machine's are this process's)
         result["arms"][arm]["threads"] = sorted({r["threads"] for r in rows
