@@ -33,6 +33,7 @@ from pathlib import Path
 from typing import Any, Sequence
 
 from sphgraph.runtime.errors import OutDirError, WriteError
+from sphgraph.runtime.pids import pid_alive
 
 LOCK_SUFFIX = ".lock"
 _COPY_BLOCK = 1 << 20
@@ -58,32 +59,6 @@ def _holder_text(raw: str) -> str:
                 f"{info.get('command', '?')}")
     except (ValueError, KeyError, TypeError):
         return "holder unknown"
-
-
-def pid_alive(pid: int) -> bool:
-    """Whether a process with this pid runs on this host (another user's counts). A zombie
-    (exited, not yet reaped: in a container whose first process reaps nothing, a killed run
-    stays one) does not run and holds nothing."""
-    if pid <= 0:
-        return False
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    except OSError:
-        return False
-    return not _zombie(pid)
-
-
-def _zombie(pid: int) -> bool:
-    """Linux: the process's state in /proc is Z; elsewhere (no /proc) False."""
-    try:
-        with open(f"/proc/{pid}/stat") as f:
-            return f.read().rsplit(")", 1)[1].split()[0] == "Z"
-    except (OSError, IndexError):
-        return False
 
 
 class RunLock:

@@ -175,7 +175,7 @@ def test_a_subreaper_reads_the_exit_codes_of_jobs_that_outlive_their_launcher(tm
 def test_a_zombie_holds_nothing(tmp_path):
     """An exited process not yet reaped (what a killed run stays where nothing reaps it) is
     not alive: its run folder's lock is stale, a job waiting on it ends."""
-    from sphgraph.runtime.outdir import pid_alive
+    from sphgraph.runtime.pids import pid_alive
     child = subprocess.Popen([sys.executable, "-c", "pass"])
     assert wait_until(lambda: not pid_alive(child.pid))       # a zombie until the wait below
     assert Path(f"/proc/{child.pid}").exists() or not sys.platform.startswith("linux")
