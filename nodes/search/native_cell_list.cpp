@@ -612,16 +612,18 @@ SearchOut search(const at::Tensor& query_t, const at::Tensor& source_t, bool sel
       const int64_t i = qorder[p];
       int64_t at = offset[i];
       const scalar_t* u = q + 3 * i;
+      const int64_t first = at;
       for (index_t c = 0; c < counts[p]; ++c, ++at, ++k) {
         oi[at] = i;
         oj[at] = h[k];
         if (geometry) {
           const scalar_t* w = s + 3 * static_cast<int64_t>(h[k]);
-          const scalar_t x = u[0] - w[0], y = u[1] - w[1], z = u[2] - w[2];
-          d0[at] = x; d1[at] = y; d2[at] = z;
-          rr[at] = std::sqrt(x * x + y * y + z * z);
+          d0[at] = u[0] - w[0]; d1[at] = u[1] - w[1]; d2[at] = u[2] - w[2];
         }
       }
+      if (geometry)   // the distances over the query's run, contiguous: a vectorised sqrt
+        for (int64_t a = first; a < at; ++a)
+          rr[a] = std::sqrt(d0[a] * d0[a] + d1[a] * d1[a] + d2[a] * d2[a]);
     }
     std::vector<index_t>().swap(h);
   });
