@@ -31,10 +31,12 @@ AFTER = {"native": state_ops._native, "box": solids._box_tensors,
          "gravity": forces._constant_vector, "gain": dfsph.PairGradients.gain}
 
 
-def _box_each_step(lo, hi, like, grow=0.0):
+def _box_each_step(lo, hi, like, margin=None, inward=False):
     lo_t = torch.tensor(lo, dtype=like.dtype, device=like.device)
     hi_t = torch.tensor(hi, dtype=like.dtype, device=like.device)
-    return (lo_t - grow, hi_t + grow) if grow else (lo_t, hi_t)
+    if margin is None:
+        return lo_t, hi_t
+    return (lo_t + margin, hi_t - margin) if inward else (lo_t - margin, hi_t + margin)
 
 
 def _gain_each_solve(self, alpha, omega, dt):

@@ -26,6 +26,7 @@ the torch bodies, :func:`clamp_to_box_torch` and :meth:`BoxSolid.collide_torch`)
 from __future__ import annotations
 
 import functools
+import math
 from dataclasses import dataclass
 
 import torch
@@ -61,20 +62,26 @@ class Solid:
         return x, v
 
 
-def _box_tensors(lo: Vec3, hi: Vec3, like: torch.Tensor, grow: float = 0.0):
-    """The corners as tensors of ``like``'s dtype and device, grown by ``grow`` on every side
-    (lo - grow, hi + grow, by tensor arithmetic); made once per box, grow, dtype and device
-    (two small tensors a step and solid saved; nothing writes into them)."""
-    return _corners(tuple(lo), tuple(hi), float(grow), like.dtype, like.device)
+def _box_tensors(lo: Vec3, hi: Vec3, like: torch.Tensor, margin: float | None = None,
+                 inward: bool = False):
+    """The corners as tensors of ``like``'s dtype and device: as given (``margin`` None), or
+    moved by ``margin`` by tensor arithmetic, outward (lo - margin, hi + margin) or ``inward``
+    (lo + margin, hi - margin). Made once per box, margin (its sign too: -0.0 and 0.0 move a
+    -0.0 corner differently), direction, dtype and device: two small tensors a step and solid
+    saved; nothing writes into them."""
+    key = None if margin is None else (float(margin), math.copysign(1.0, margin))
+    return _corners(tuple(lo), tuple(hi), key, inward, like.dtype, like.device)
 
 
 @functools.lru_cache(maxsize=64)
-def _corners(lo: Vec3, hi: Vec3, grow: float, dtype: torch.dtype, device: torch.device):
+def _corners(lo: Vec3, hi: Vec3, margin: tuple[float, float] | None, inward: bool,
+             dtype: torch.dtype, device: torch.device):
     lo_t = torch.tensor(lo, dtype=dtype, device=device)
     hi_t = torch.tensor(hi, dtype=dtype, device=device)
-    if grow:
-        lo_t, hi_t = lo_t - grow, hi_t + grow
-    return lo_t, hi_t
+    if margin is None:
+        return lo_t, hi_t
+    m = margin[0]
+    return (lo_t + m, hi_t - m) if inward else (lo_t - m, hi_t + m)
 
 
 def native_kernels(*tensors: torch.Tensor):
@@ -114,7 +121,7 @@ class BoxContainer(Solid):
         return torch.minimum(x - lo, hi - x).min(-1).values
 
     def collide(self, x_old, x, v, margin):
-        return clamp_to_box(x, v, *_box_tensors(self.lo, self.hi, x, -margin))
+        return clamp_to_box(x, v, *_box_tensors(self.lo, self.hi, x, margin, inward=True))
 
 
 @dataclass(frozen=True)

@@ -26,8 +26,8 @@ def pid_alive(pid: int) -> bool:
 
 def _zombie(pid: int) -> bool:
     """Linux: the process's state in /proc is Z; elsewhere (no /proc) False."""
-    try:
-        with open(f"/proc/{pid}/stat") as f:
-            return f.read().rsplit(")", 1)[1].split()[0] == "Z"
-    except (OSError, IndexError):
+    try:       # bytes: the name in parentheses is any 15 bytes, maybe half a UTF-8 character
+        with open(f"/proc/{pid}/stat", "rb") as f:
+            return f.read().rsplit(b")", 1)[1].split()[0] == b"Z"
+    except (OSError, IndexError, ValueError):
         return False

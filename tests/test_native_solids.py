@@ -150,3 +150,21 @@ def test_an_obstacle_run_is_the_same_with_and_without_the_kernels(monkeypatch, e
     (a, stopped_a), (b, stopped_b) = final(True), final(False)
     assert stopped_a == stopped_b > 20
     assert same_bits((a.x, a.v), (b.x, b.v))
+
+
+def test_the_cached_corners_keep_each_directions_arithmetic():
+    """The box corners are made once per box, margin, direction, dtype and device
+    (solids._box_tensors); each entry holds what the per-step arithmetic gave: a -0.0 corner
+    moved inward by 0.0 (lo + 0.0) is +0.0, outward (lo - 0.0) stays -0.0, and a margin of
+    -0.0 is not the entry of 0.0."""
+    like = torch.zeros(1, 3)
+    lo, hi = (-0.0, 0.0, -0.0), (1.0, -0.0, 2.0)
+    for margin in (0.0, -0.0, 1e-3):
+        for inward in (False, True):
+            got = solids._box_tensors(lo, hi, like, margin, inward=inward)
+            lo_t, hi_t = torch.tensor(lo), torch.tensor(hi)
+            want = (lo_t + margin, hi_t - margin) if inward else (lo_t - margin, hi_t + margin)
+            assert same_bits(got, want), (margin, inward)
+            assert solids._box_tensors(lo, hi, like, margin, inward=inward)[0] is got[0]
+    raw = solids._box_tensors(lo, hi, like)
+    assert same_bits(raw, (torch.tensor(lo), torch.tensor(hi)))

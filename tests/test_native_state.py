@@ -95,9 +95,9 @@ def test_what_the_kernels_do_not_take_runs_the_composition(ext, monkeypatch):
     expanded = torch.tensor([0.0, -9.81, 0.0]).expand(500, 3)     # gravity's accel: a view
     assert state_ops._native((x, v, expanded)) is None
     assert state_ops._native((x, v.double())) is None
-    xs, vs = state_ops.advance(x, v, expanded, 1e-3)
-    v_ref = v + 1e-3 * expanded
-    assert torch.equal(vs, v_ref) and torch.equal(xs, x + 1e-3 * v_ref)
+    xs, vs = state_ops.advance(x, v, expanded, 1e-3)          # the composition, on the view
+    xn, vn = ext.advance(x, v, expanded.contiguous(), 1e-3)   # the kernel, on a copy
+    assert torch.equal(bits(xs), bits(xn)) and torch.equal(bits(vs), bits(vn))
     assert state_ops._native((x, v, a)) is not None
     monkeypatch.setenv("SPHGRAPH_NATIVE", "0")
     assert state_ops._native((x, v, a)) is None
@@ -114,7 +114,7 @@ def test_bad_shapes_are_refused_with_the_argument_named(ext):
         ext.advance(x, v.double(), v, 1e-3)
 
 
-def test_a_run_through_the_kernels_is_the_composition_run(monkeypatch):
+def test_a_run_through_the_kernels_is_the_composition_run(ext, monkeypatch):
     """The splash preview's first steps with the whole-state kernels and with their torch
     compositions (every other native kernel on in both): the same state, bit for bit."""
     from sphgraph.runtime.session import run_graph
@@ -128,7 +128,17 @@ def test_a_run_through_the_kernels_is_the_composition_run(monkeypatch):
         p = result.state["fluid"]
         return p.x.clone(), p.v.clone(), result.steps
 
+    used = []
+    real = state_ops._native
+
+    def counted(tensors):
+        ext = real(tensors)
+        used.append(ext is not None)
+        return ext
+
+    monkeypatch.setattr(state_ops, "_native", counted)
     xa, va, na = final(True)
+    assert used and all(used)               # every call of the run went through the kernels
     xb, vb, nb = final(False)
     assert na == nb > 5
     assert torch.equal(bits(xa), bits(xb)) and torch.equal(bits(va), bits(vb))

@@ -172,11 +172,12 @@ def test_a_subreaper_reads_the_exit_codes_of_jobs_that_outlive_their_launcher(tm
     assert result == {"subreaper": True, "codes": [130, -signal.SIGKILL]}
 
 
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="a zombie is told from /proc")
 def test_a_zombie_holds_nothing(tmp_path):
     """An exited process not yet reaped (what a killed run stays where nothing reaps it) is
     not alive: its run folder's lock is stale, a job waiting on it ends."""
     from sphgraph.runtime.pids import pid_alive
     child = subprocess.Popen([sys.executable, "-c", "pass"])
     assert wait_until(lambda: not pid_alive(child.pid))       # a zombie until the wait below
-    assert Path(f"/proc/{child.pid}").exists() or not sys.platform.startswith("linux")
+    assert Path(f"/proc/{child.pid}").exists()               # not reaped yet: a zombie
     assert child.wait(10) == 0 and not pid_alive(child.pid)
