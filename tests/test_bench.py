@@ -197,3 +197,27 @@ def test_the_independent_check_deposits_cubes_by_their_exact_overlaps():
     smooth = check.gaussian(blob, 1.5)
     assert abs(smooth.sum() - blob.sum()) < 1e-9 and smooth.max() < 1.0
     assert check.gaussian(blob, 0) is blob
+
+
+def test_the_state_ops_bench_compares_arms_that_agree_and_restores_the_kernels(capsys):
+    """bench/state_ops.py: its "before" arm runs the compositions and makes the per-step
+    tensors anew, its "after" arm the kernels and caches; both give the same state bit for
+    bit (what its docstring promises), and the run leaves the library as it found it."""
+    import torch
+
+    from sphgraph.nodes import dfsph, forces, solids, state_ops
+    from sphgraph.runtime.session import run_graph
+    bench = _bench_script("state_ops")
+    graph = bench.GRAPHS / "splash_preview.json"
+    states = {}
+    for name, arm in (("before", bench.BEFORE), ("after", bench.AFTER)):
+        bench.use(arm)
+        assert (state_ops._native((torch.zeros(4, 3),)) is None) == (name == "before")
+        p = run_graph(graph, until=0.02, progress=False).state["fluid"]
+        states[name] = (p.x.view(torch.int32).clone(), p.v.view(torch.int32).clone())
+    assert all(torch.equal(a, b) for a, b in zip(states["before"], states["after"]))
+    assert bench.main(["--rounds", "1", "--until", "0.01"]) == 0
+    out = capsys.readouterr().out
+    assert "after / before, median pair" in out and "splash_preview to 0.01 s" in out
+    assert (state_ops._native, solids._box_tensors, forces._constant_vector,
+            dfsph.PairGradients.gain) == tuple(bench.AFTER.values())
