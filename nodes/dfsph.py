@@ -161,10 +161,10 @@ class PairGradients:
     def gain(self, alpha: torch.Tensor, omega: float, dt: float) -> torch.Tensor:
         """The Jacobi gain omega alpha / dt^2 of both solves, computed once a step (the same
         tensor for the same alpha, omega and dt)."""
-        key = (alpha, omega, dt)
-        if self._gain is None or self._gain[0][0] is not alpha or self._gain[0][1:] != key[1:]:
-            self._gain = (key, omega * alpha / (dt * dt))
-        return self._gain[1]
+        cached = self._gain
+        if cached is None or cached[0] is not alpha or cached[1:3] != (omega, dt):
+            self._gain = cached = (alpha, omega, dt, omega * alpha / (dt * dt))
+        return cached[3]
 
     def _fused(self, *tensors: torch.Tensor):
         """The fused kernels when every tensor is a CPU tensor of the particles' dtype (else

@@ -35,6 +35,21 @@ def neighbours(particles, boundary=None, backend="cell_list"):
     return node.run(ctx(), particles, boundary)["neighbours"]
 
 
+def built(extension):
+    """The compiled module of a native extension (``native_build.Extension``), built now if
+    needed; fails the test, naming the extension and why, where it cannot be built (the
+    native kernels' tests compare against it, so a missing build is a failure, not a skip)."""
+    extension.load()
+    assert extension.module is not None, f"{extension.what}: {extension.error}"
+    return extension.module
+
+
+def bits(t: torch.Tensor) -> torch.Tensor:
+    """A float32 / float64 tensor's bit patterns (int32 / int64): equal only where every value,
+    the sign of a zero too, is the same."""
+    return t.view(torch.int32 if t.dtype == torch.float32 else torch.int64)
+
+
 def wait_until(cond, timeout: float = 120.0) -> bool:
     """Poll ``cond()`` every 50 ms until it holds (True) or ``timeout`` seconds pass (False)."""
     end = time.monotonic() + timeout

@@ -18,15 +18,14 @@ from sphgraph.nodes.control.guide_block import Block
 from sphgraph.nodes.control.guide_grid import GuideGrid
 from sphgraph.nodes.control.guide_solve import screened_poisson, screened_poisson_torch
 from sphgraph.nodes.native_build import GUIDE_KERNELS
+from tests.helpers import built
 
 WALLS = ((0.0, 0.0, 0.0), (1.6, 0.4, 0.59))
 
 
 @pytest.fixture(scope="module")
 def ext():
-    GUIDE_KERNELS.load()
-    assert GUIDE_KERNELS.module is not None, f"native guide kernels: {GUIDE_KERNELS.error}"
-    return GUIDE_KERNELS.module
+    return built(GUIDE_KERNELS)
 
 
 def particles(n, seed):

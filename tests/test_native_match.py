@@ -14,13 +14,12 @@ from sphgraph.nodes.control.correction import block_sums, block_sums_torch, min_
 from sphgraph.nodes.control.points import make_points
 from sphgraph.nodes.control.sampling import point_pairs, sample, sample_sums, sample_sums_torch
 from sphgraph.nodes.native_build import MATCH_KERNELS
+from tests.helpers import built
 
 
 @pytest.fixture(scope="module")
 def ext():
-    MATCH_KERNELS.load()
-    assert MATCH_KERNELS.module is not None, f"native match kernels: {MATCH_KERNELS.error}"
-    return MATCH_KERNELS.module
+    return built(MATCH_KERNELS)
 
 
 def cloud(n, k, seed, dtype=torch.float32):

@@ -11,18 +11,13 @@ import torch
 
 from sphgraph.nodes import solids
 from sphgraph.nodes.native_build import SOLID_KERNELS
+from tests.helpers import bits, built
 from sphgraph.nodes.solids import BoxContainer, BoxSolid, clamp_to_box, clamp_to_box_torch
 
 
 @pytest.fixture(scope="module")
 def ext():
-    SOLID_KERNELS.load()
-    assert SOLID_KERNELS.module is not None, f"native box-collision kernels: {SOLID_KERNELS.error}"
-    return SOLID_KERNELS.module
-
-
-def bits(t: torch.Tensor) -> torch.Tensor:
-    return t.view(torch.int32 if t.dtype == torch.float32 else torch.int64)
+    return built(SOLID_KERNELS)
 
 
 def same_bits(a, b):

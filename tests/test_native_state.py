@@ -12,17 +12,12 @@ import torch
 
 from sphgraph.nodes import state_ops
 from sphgraph.nodes.native_build import STATE_KERNELS
+from tests.helpers import bits, built
 
 
 @pytest.fixture(scope="module")
 def ext():
-    STATE_KERNELS.load()
-    assert STATE_KERNELS.module is not None, f"native whole-state kernels: {STATE_KERNELS.error}"
-    return STATE_KERNELS.module
-
-
-def bits(t: torch.Tensor) -> torch.Tensor:
-    return t.view(torch.int32 if t.dtype == torch.float32 else torch.int64)
+    return built(STATE_KERNELS)
 
 
 def state(n: int, seed: int, dtype) -> list[torch.Tensor]:
